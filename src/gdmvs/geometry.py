@@ -1,0 +1,685 @@
+"""Epipolar geometry for depth-range-free multi-view stereo.
+
+Pure, batched, differentiable functions. Conventions (docs/conventions.md):
+
+* intrinsics ``K`` in pixels; pixel ``(u, v)`` is the centre of column ``u``,
+  row ``v`` (integer coordinates at pixel centres);
+* poses are world-to-camera ``[R | t; 0 0 0 1]`` with OpenCV axes (x right,
+  y down, z forward); ``src_T_ref`` maps reference-camera points to a source
+  camera;
+* ``*`` in a shape is any number of broadcastable batch dimensions, ``N`` a
+  number of reference pixels.
+
+The epipolar line of a reference pixel in a source image is parametrised by
+``p(lam) = origin + lam * direction``: ``origin`` is the point of the line
+closest to the source image's centre and ``direction`` the unit vector along
+which the match moves as the reference depth grows. The paper's epipolar
+disparity flow (eq. 1) is then ``e = lam - lam_0``. Every reference depth in
+``(0, inf)`` with a positive source depth maps to one ``lam`` in the open
+interval ``(lam_min, lam_max)``, which is how the initialisation of Sec. 3.2
+finds its search range without any depth range.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "EpipolarLines",
+    "InitialDepth",
+    "camera_centers",
+    "clip_line_to_image",
+    "depth_from_lam",
+    "depth_from_match",
+    "epipolar_lines",
+    "epipoles",
+    "fuse_inverse_depth",
+    "initial_depth",
+    "inverse_pose",
+    "lam_from_depth",
+    "match_from_depth",
+    "pixel_grid",
+    "point_rays",
+    "project",
+    "relative_pose",
+    "relative_pose_distance",
+    "scene_scale",
+    "unproject",
+    "vanishing_points",
+]
+
+
+def _eps(x: Tensor) -> float:
+    return float(torch.finfo(x.dtype).eps)
+
+
+def inverse_pose(T: Tensor) -> Tensor:
+    """Invert rigid transforms in closed form, without a matrix inverse.
+
+    Args:
+        T: ``(*, 4, 4)`` rigid transforms ``[R | t; 0 0 0 1]``.
+
+    Returns:
+        ``(*, 4, 4)`` ``[R^T | -R^T t; 0 0 0 1]``.
+
+    Example:
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([1.0, 2.0, 3.0])
+        >>> inverse_pose(T)[:3, 3]
+        tensor([-1., -2., -3.])
+    """
+    R_t = T[..., :3, :3].transpose(-1, -2)
+    t = T[..., :3, 3:]
+    out = torch.zeros_like(T)
+    out[..., :3, :3] = R_t
+    out[..., :3, 3:] = -R_t @ t
+    out[..., 3, 3] = 1
+    return out
+
+
+def relative_pose(ref_T_world: Tensor, src_T_world: Tensor) -> Tensor:
+    """Transform from the reference camera to each source camera.
+
+    Args:
+        ref_T_world: ``(*, 4, 4)`` world-to-reference-camera poses.
+        src_T_world: ``(*, 4, 4)`` world-to-source-camera poses (broadcast
+            against ``ref_T_world``).
+
+    Returns:
+        ``(*, 4, 4)`` ``src_T_ref = src_T_world @ inverse(ref_T_world)``.
+
+    Example:
+        >>> ref = torch.eye(4); src = torch.eye(4); src[0, 3] = -1.0
+        >>> relative_pose(ref, src)[:3, 3]
+        tensor([-1., 0., 0.])
+    """
+    return src_T_world @ inverse_pose(ref_T_world)
+
+
+def camera_centers(cam_T_world: Tensor) -> Tensor:
+    """Camera centres in world coordinates, ``C = -R^T t``.
+
+    Args:
+        cam_T_world: ``(*, 4, 4)`` world-to-camera poses.
+
+    Returns:
+        ``(*, 3)`` centres.
+
+    Example:
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([1.0, 2.0, 3.0])
+        >>> camera_centers(T)
+        tensor([-1., -2., -3.])
+    """
+    R = cam_T_world[..., :3, :3]
+    t = cam_T_world[..., :3, 3]
+    return -(R.transpose(-1, -2) @ t.unsqueeze(-1)).squeeze(-1)
+
+
+def scene_scale(cam_T_world: Tensor) -> Tensor:
+    """Scene scale from the poses alone: the mean reference-source baseline.
+
+    Dividing every translation by this scale makes the geometry (and the
+    network's input) independent of the unit of the poses (DESIGN.md 3.2).
+
+    Args:
+        cam_T_world: ``(*, V, 4, 4)`` poses, view 0 the reference, ``V >= 2``.
+
+    Returns:
+        ``(*)`` mean distance between the reference centre and the source
+        centres; 0 when every source shares the reference centre.
+
+    Example:
+        >>> T = torch.eye(4).repeat(3, 1, 1); T[1, 0, 3] = 2.0; T[2, 1, 3] = 4.0
+        >>> scene_scale(T)
+        tensor(3.)
+    """
+    C = camera_centers(cam_T_world)
+    baselines: Tensor = (C[..., 1:, :] - C[..., :1, :]).norm(dim=-1)
+    return baselines.mean(dim=-1)
+
+
+def relative_pose_distance(src_T_ref: Tensor) -> Tensor:
+    """The relative pose distance of eq. 8, ``sqrt(||t|| + 2/3 tr(I - R))``.
+
+    Args:
+        src_T_ref: ``(*, 4, 4)`` relative poses.
+
+    Returns:
+        ``(*)`` distances, 0 for the identity.
+
+    Example:
+        >>> T = torch.eye(4); T[0, 3] = 4.0
+        >>> relative_pose_distance(T)
+        tensor(2.)
+    """
+    R = src_T_ref[..., :3, :3]
+    t = src_T_ref[..., :3, 3]
+    trace = R.diagonal(dim1=-2, dim2=-1).sum(-1)
+    # tr(I - R) = 3 - tr(R) >= 0 for a rotation; clamp against round-off.
+    dist: Tensor = t.norm(dim=-1) + (2.0 / 3.0) * (3.0 - trace).clamp_min(0)
+    return dist.clamp_min(0).sqrt()
+
+
+def pixel_grid(
+    height: int, width: int, dtype: torch.dtype = torch.float32, device: torch.device | None = None
+) -> Tensor:
+    """Pixel-centre coordinates of an image, row-major.
+
+    Args:
+        height: image height H.
+        width: image width W.
+        dtype: floating dtype of the result.
+        device: device of the result.
+
+    Returns:
+        ``(H * W, 2)`` ``(u, v)`` with ``u`` the column, integers at pixel centres.
+
+    Example:
+        >>> pixel_grid(2, 3)[:4]
+        tensor([[0., 0.],
+                [1., 0.],
+                [2., 0.],
+                [0., 1.]])
+    """
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=dtype, device=device),
+        torch.arange(width, dtype=dtype, device=device),
+        indexing="ij",
+    )
+    return torch.stack([u, v], dim=-1).reshape(-1, 2)
+
+
+def _homogeneous(pix: Tensor) -> Tensor:
+    return torch.cat([pix, torch.ones_like(pix[..., :1])], dim=-1)
+
+
+def _apply(M: Tensor, x: Tensor) -> Tensor:
+    """``(*, 3, 3) x (*, N, 3) -> (*, N, 3)``."""
+    return torch.einsum("...ij,...nj->...ni", M, x)
+
+
+def project(points: Tensor, K: Tensor) -> Tensor:
+    """Project camera-frame points to pixels.
+
+    Args:
+        points: ``(*, N, 3)`` points in the camera frame, ``z > 0``.
+        K: ``(*, 3, 3)`` intrinsics.
+
+    Returns:
+        ``(*, N, 2)`` pixel coordinates.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> project(torch.tensor([[0.1, 0.2, 2.0]]), K)
+        tensor([[55., 50.]])
+    """
+    p = _apply(K, points)
+    return p[..., :2] / p[..., 2:]
+
+
+def unproject(pix: Tensor, depth: Tensor, K: Tensor) -> Tensor:
+    """Back-project pixels with their z-depth to camera-frame points.
+
+    Args:
+        pix: ``(*, N, 2)`` pixel coordinates.
+        depth: ``(*, N)`` z-depth.
+        K: ``(*, 3, 3)`` intrinsics.
+
+    Returns:
+        ``(*, N, 3)`` points with ``z = depth``.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> unproject(torch.tensor([[55.0, 50.0]]), torch.tensor([2.0]), K)
+        tensor([[0.1000, 0.2000, 2.0000]])
+    """
+    return _apply(torch.linalg.inv(K), _homogeneous(pix)) * depth.unsqueeze(-1)
+
+
+def epipoles(K_src: Tensor, src_T_ref: Tensor) -> Tensor:
+    """Epipoles in the source images, in homogeneous pixel coordinates.
+
+    The epipole is the image of the reference camera's centre. Its last
+    coordinate is 0 when the baseline is parallel to the source image plane
+    (the epipole lies at infinity), and the whole vector is 0 for a zero
+    baseline (no epipolar geometry).
+
+    Args:
+        K_src: ``(*, 3, 3)`` source intrinsics.
+        src_T_ref: ``(*, 4, 4)`` reference-to-source transforms.
+
+    Returns:
+        ``(*, 3)`` ``K_src @ t``.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([0.1, 0.0, 1.0])
+        >>> epipoles(K, T)
+        tensor([60., 40.,  1.])
+    """
+    return (K_src @ src_T_ref[..., :3, 3:]).squeeze(-1)
+
+
+def vanishing_points(pix_ref: Tensor, K_ref: Tensor, K_src: Tensor, src_T_ref: Tensor) -> Tensor:
+    """Images of the reference rays' points at infinity, homogeneous.
+
+    Args:
+        pix_ref: ``(*, N, 2)`` reference pixels.
+        K_ref: ``(*, 3, 3)`` reference intrinsics.
+        K_src: ``(*, 3, 3)`` source intrinsics.
+        src_T_ref: ``(*, 4, 4)`` reference-to-source transforms.
+
+    Returns:
+        ``(*, N, 3)`` ``K_src R K_ref^-1 [u, v, 1]``; the last coordinate is
+        the rate at which source depth grows with reference depth (<= 0: the
+        ray's far end is not in front of the source camera).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([0.1, 0.0, 0.0])
+        >>> vanishing_points(torch.tensor([[50.0, 40.0]]), K, K, T)
+        tensor([[50., 40.,  1.]])
+    """
+    M = K_src @ src_T_ref[..., :3, :3] @ torch.linalg.inv(K_ref)
+    return _apply(M, _homogeneous(pix_ref))
+
+
+class EpipolarLines(NamedTuple):
+    """Epipolar lines of reference pixels in a source image.
+
+    All fields broadcast to ``(*, N, ...)``; ``lam`` values are pixels along
+    ``direction`` from ``origin``.
+
+    Attributes:
+        ray: ``(*, N, 3)`` the paper's ``R K_0^-1 p_r``: the reference ray in
+            source-camera axes, scaled so that the point at reference depth
+            ``d`` is ``ray * d + t``.
+        t: ``(*, 1, 3)`` the reference-to-source translation.
+        origin: ``(*, N, 2)`` the line's point closest to the source image centre.
+        direction: ``(*, N, 2)`` unit direction of growing reference depth.
+        lam_min: ``(*, N)`` start of the positive-depth part (``-inf`` if unbounded).
+        lam_max: ``(*, N)`` end of the positive-depth part (``+inf`` if unbounded).
+        valid: ``(*, N)`` the line exists and has a positive-depth part.
+    """
+
+    ray: Tensor
+    t: Tensor
+    origin: Tensor
+    direction: Tensor
+    lam_min: Tensor
+    lam_max: Tensor
+    valid: Tensor
+
+
+def epipolar_lines(
+    pix_ref: Tensor, K_ref: Tensor, K_src: Tensor, src_T_ref: Tensor, height: int, width: int
+) -> EpipolarLines:
+    """Epipolar lines, directions and positive-depth segments (Sec. 3.2).
+
+    With ``a = K_src R K_ref^-1 p`` (the vanishing point) and ``b = K_src t``
+    (the epipole), both homogeneous, the match at reference depth ``d`` is the
+    dehomogenised ``a d + b`` and its source depth is ``a_z d + b_z``. The line
+    is ``a x b``; the match moves along ``a_xy b_z - b_xy a_z`` as ``d`` grows,
+    from the epipole (if ``b_z > 0``; else from infinity) to the vanishing
+    point (if ``a_z > 0``; else to infinity). Lines are degenerate (invalid)
+    for a zero baseline or a reference pixel at the epipole of the reference
+    image, where the whole ray projects to one point.
+
+    Args:
+        pix_ref: ``(*, N, 2)`` reference pixels.
+        K_ref: ``(*, 3, 3)`` reference intrinsics.
+        K_src: ``(*, 3, 3)`` source intrinsics.
+        src_T_ref: ``(*, 4, 4)`` reference-to-source transforms.
+        height: source image height (the origin is taken nearest its centre).
+        width: source image width.
+
+    Returns:
+        :class:`EpipolarLines`.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([-0.1, 0.0, 0.0])
+        >>> lines = epipolar_lines(torch.tensor([[50.0, 40.0]]), K, K, T, 80, 100)
+        >>> lines.direction, lines.lam_max, bool(lines.valid[0])
+        (tensor([[1., 0.]]), tensor([0.5000]), True)
+    """
+    R = src_T_ref[..., :3, :3]
+    t = src_T_ref[..., :3, 3].unsqueeze(-2)  # (*, 1, 3)
+    ray = _apply(R @ torch.linalg.inv(K_ref), _homogeneous(pix_ref))  # (*, N, 3)
+    a = _apply(K_src, ray)  # vanishing points
+    b = _apply(K_src, t)  # epipole, (*, 1, 3)
+    b = b.expand_as(a)
+    line = torch.linalg.cross(a, b, dim=-1)
+    normal = line[..., :2]
+    nrm = normal.norm(dim=-1)
+    # A line exists when a and b are not parallel (and b != 0).
+    scale = a.norm(dim=-1) * b.norm(dim=-1)
+    has_line = nrm > 1e3 * _eps(a) * scale
+    nrm_safe = torch.where(has_line, nrm, torch.ones_like(nrm))
+    direction = torch.stack([-normal[..., 1], normal[..., 0]], dim=-1) / nrm_safe.unsqueeze(-1)
+    centre = torch.tensor([(width - 1) / 2, (height - 1) / 2], dtype=a.dtype, device=a.device)
+    # Closest point to the centre: c - (l . [c, 1]) / |n|^2 * n.
+    offset = (normal * centre).sum(-1) + line[..., 2]
+    origin = centre - (offset / nrm_safe**2).unsqueeze(-1) * normal
+    origin = torch.where(has_line.unsqueeze(-1), origin, centre.expand_as(origin))
+
+    inf = torch.full_like(nrm, float("inf"))
+    a_z, b_z = a[..., 2], b[..., 2]
+    safe_bz = torch.where(b_z > 0, b_z, torch.ones_like(b_z))
+    safe_az = torch.where(a_z > 0, a_z, torch.ones_like(a_z))
+    lam_e = ((b[..., :2] / safe_bz.unsqueeze(-1) - origin) * direction).sum(-1)
+    lam_v = ((a[..., :2] / safe_az.unsqueeze(-1) - origin) * direction).sum(-1)
+    lam_min = torch.where(b_z > 0, lam_e, -inf)
+    lam_max = torch.where(a_z > 0, lam_v, inf)
+    valid = has_line & ((a_z > 0) | (b_z > 0)) & (lam_min < lam_max)
+    return EpipolarLines(ray, t, origin, direction, lam_min, lam_max, valid)
+
+
+def clip_line_to_image(
+    origin: Tensor, direction: Tensor, height: int, width: int, margin: float = 0.0
+) -> tuple[Tensor, Tensor]:
+    """Parameter interval of a line inside the image rectangle (Liang-Barsky).
+
+    The rectangle is the hull of the pixel centres, ``[0, W-1] x [0, H-1]``,
+    grown by ``margin`` pixels on every side.
+
+    Args:
+        origin: ``(*, 2)`` a point of each line.
+        direction: ``(*, 2)`` unit directions.
+        height: image height H.
+        width: image width W.
+        margin: pixels added on each side.
+
+    Returns:
+        ``(lam_in, lam_out)``, each ``(*)``; ``lam_in > lam_out`` where the
+        line misses the rectangle.
+
+    Example:
+        >>> clip_line_to_image(torch.tensor([[5.0, 2.0]]), torch.tensor([[1.0, 0.0]]), 5, 10)
+        (tensor([-5.]), tensor([4.]))
+    """
+    lo = torch.tensor([-margin, -margin], dtype=origin.dtype, device=origin.device)
+    hi = torch.tensor(
+        [width - 1 + margin, height - 1 + margin], dtype=origin.dtype, device=origin.device
+    )
+    inf = float("inf")
+    moving = direction.abs() > 1e-12
+    d_safe = torch.where(moving, direction, torch.ones_like(direction))
+    t0 = (lo - origin) / d_safe
+    t1 = (hi - origin) / d_safe
+    enter = torch.minimum(t0, t1)
+    leave = torch.maximum(t0, t1)
+    inside = (origin >= lo) & (origin <= hi)
+    enter = torch.where(moving, enter, torch.where(inside, -inf, inf))
+    leave = torch.where(moving, leave, torch.where(inside, inf, -inf))
+    return enter.amax(dim=-1), leave.amin(dim=-1)
+
+
+def depth_from_match(
+    pix_src: Tensor, ray: Tensor, t: Tensor, K_src: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Reference and source depth of a match on the epipolar line (eq. 3-4).
+
+    With ``p_s = K_src^-1 [u, v, 1]`` and ``p_r = R K_0^-1 p_ref`` (``ray``),
+    the x form is used where ``|p_sx p_rz - p_sz p_rx| >= |p_sy p_rz - p_sz
+    p_ry|``, i.e. where the epipolar direction (in normalised coordinates) has
+    the larger x component, and the y form elsewhere: each is the better
+    conditioned one there.
+
+    Args:
+        pix_src: ``(*, N, 2)`` matches in the source image.
+        ray: ``(*, N, 3)`` ``R K_0^-1 [u, v, 1]`` of the reference pixels.
+        t: ``(*, 1, 3)`` or ``(*, N, 3)`` reference-to-source translations.
+        K_src: ``(*, 3, 3)`` source intrinsics.
+
+    Returns:
+        ``(depth_ref, depth_src)``, each ``(*, N)``. Matches off the line give
+        the depth of the line point with the same x (or y) coordinate.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> ray = torch.tensor([[0.0, 0.0, 1.0]]); t = torch.tensor([[-0.1, 0.0, 0.0]])
+        >>> depth_from_match(torch.tensor([[45.0, 40.0]]), ray, t, K)
+        (tensor([2.]), tensor([2.]))
+    """
+    p_s = _apply(torch.linalg.inv(K_src), _homogeneous(pix_src))
+    t = t.expand_as(ray)
+    den_x = p_s[..., 0] * ray[..., 2] - p_s[..., 2] * ray[..., 0]
+    den_y = p_s[..., 1] * ray[..., 2] - p_s[..., 2] * ray[..., 1]
+    use_x = den_x.abs() >= den_y.abs()
+    den = torch.where(use_x, den_x, den_y)
+    num_r = torch.where(
+        use_x,
+        t[..., 0] * p_s[..., 2] - t[..., 2] * p_s[..., 0],
+        t[..., 1] * p_s[..., 2] - t[..., 2] * p_s[..., 1],
+    )
+    num_s = torch.where(
+        use_x,
+        t[..., 0] * ray[..., 2] - t[..., 2] * ray[..., 0],
+        t[..., 1] * ray[..., 2] - t[..., 2] * ray[..., 1],
+    )
+    den = torch.where(den == 0, torch.full_like(den, _eps(den)), den)
+    return num_r / den, num_s / den
+
+
+def match_from_depth(
+    depth_ref: Tensor, ray: Tensor, t: Tensor, K_src: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Project reference points at a given depth into the source image.
+
+    Args:
+        depth_ref: ``(*, N)`` reference depths.
+        ray: ``(*, N, 3)`` ``R K_0^-1 [u, v, 1]``.
+        t: ``(*, 1, 3)`` reference-to-source translations.
+        K_src: ``(*, 3, 3)`` source intrinsics.
+
+    Returns:
+        ``(pix_src, depth_src)``: ``(*, N, 2)`` matches and ``(*, N)`` source
+        depths (the match is meaningful only where ``depth_src > 0``).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> ray = torch.tensor([[0.0, 0.0, 1.0]]); t = torch.tensor([[-0.1, 0.0, 0.0]])
+        >>> match_from_depth(torch.tensor([2.0]), ray, t, K)
+        (tensor([[45., 40.]]), tensor([2.]))
+    """
+    X = ray * depth_ref.unsqueeze(-1) + t
+    z = X[..., 2]
+    z_safe = torch.where(z.abs() > 0, z, torch.full_like(z, _eps(z)))
+    p = _apply(K_src, X)
+    return p[..., :2] / z_safe.unsqueeze(-1), z
+
+
+def depth_from_lam(lam: Tensor, lines: EpipolarLines, K_src: Tensor) -> tuple[Tensor, Tensor]:
+    """Depths of the match ``origin + lam * direction`` (eq. 3-4).
+
+    Args:
+        lam: ``(*, N)`` positions along the lines, in pixels.
+        lines: the :class:`EpipolarLines`.
+        K_src: ``(*, 3, 3)`` source intrinsics.
+
+    Returns:
+        ``(depth_ref, depth_src)``, each ``(*, N)``; both positive for
+        ``lam_min < lam < lam_max``.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([-0.1, 0.0, 0.0])
+        >>> lines = epipolar_lines(torch.tensor([[50.0, 40.0]]), K, K, T, 80, 100)
+        >>> depth_from_lam(torch.tensor([-4.5]), lines, K)[0]
+        tensor([2.])
+    """
+    pix = lines.origin + lam.unsqueeze(-1) * lines.direction
+    return depth_from_match(pix, lines.ray, lines.t, K_src)
+
+
+def lam_from_depth(
+    depth_ref: Tensor, lines: EpipolarLines, K_src: Tensor, lam_lo: Tensor, lam_hi: Tensor
+) -> Tensor:
+    """Position along the epipolar line of a reference depth, kept in ``[lam_lo, lam_hi]``.
+
+    The inverse of :func:`depth_from_lam` inside the positive-depth segment.
+    A depth whose point lies behind the source camera maps to the end of the
+    segment it passed (``lam_hi`` when it is too far, ``lam_lo`` when too
+    near), so the result is always finite.
+
+    Args:
+        depth_ref: ``(*, N)`` positive reference depths.
+        lines: the :class:`EpipolarLines`.
+        K_src: ``(*, 3, 3)`` source intrinsics.
+        lam_lo: ``(*, N)`` finite lower bound, inside ``(lam_min, lam_max)``.
+        lam_hi: ``(*, N)`` finite upper bound, inside ``(lam_min, lam_max)``.
+
+    Returns:
+        ``(*, N)`` ``lam``.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([-0.1, 0.0, 0.0])
+        >>> lines = epipolar_lines(torch.tensor([[50.0, 40.0]]), K, K, T, 80, 100)
+        >>> lo, hi = torch.tensor([-50.0]), torch.tensor([0.49])
+        >>> lam_from_depth(torch.tensor([2.0]), lines, K, lo, hi)
+        tensor([-4.5000])
+    """
+    pix, z = match_from_depth(depth_ref, lines.ray, lines.t, K_src)
+    lam = ((pix - lines.origin) * lines.direction).sum(-1)
+    behind = torch.where(lines.ray[..., 2] < 0, lam_hi, lam_lo)
+    lam = torch.where(z > 0, lam, behind)
+    return torch.minimum(torch.maximum(lam, lam_lo), lam_hi)
+
+
+def fuse_inverse_depth(depths: Tensor, weights: Tensor, dim: int = -2) -> Tensor:
+    """Fuse per-source depths as a weighted mean of inverse depth.
+
+    Args:
+        depths: ``(*, S, N)`` positive per-source depths (any value where the
+            weight is 0).
+        weights: ``(*, S, N)`` non-negative weights (e.g. a validity mask or a
+            masked softmax).
+        dim: the source dimension.
+
+    Returns:
+        ``(*, N)`` fused depth; where every weight is 0, the plain mean of
+        inverse depth over the sources.
+
+    Example:
+        >>> fuse_inverse_depth(torch.tensor([[1.0], [4.0]]), torch.tensor([[1.0], [0.0]]))
+        tensor([1.])
+    """
+    inv = 1.0 / depths.clamp_min(torch.finfo(depths.dtype).tiny)
+    wsum = weights.sum(dim)
+    fused = (inv * weights).sum(dim) / wsum.clamp_min(torch.finfo(depths.dtype).tiny)
+    fused = torch.where(wsum > 0, fused, inv.mean(dim))
+    return 1.0 / fused
+
+
+class InitialDepth(NamedTuple):
+    """The range-free initialisation of Sec. 3.2.
+
+    Attributes:
+        lines: the :class:`EpipolarLines`, fields ``(*, S, N, ...)``.
+        lam_lo: ``(*, S, N)`` start of the visible positive-depth segment.
+        lam_hi: ``(*, S, N)`` end of the visible positive-depth segment.
+        lam_mid: ``(*, S, N)`` its midpoint, the initial match.
+        depth_src: ``(*, S, N)`` reference depth of each source's initial match.
+        valid: ``(*, S, N)`` the reference ray is visible in that source.
+        depth: ``(*, N)`` fused initial depth ``D_0``.
+    """
+
+    lines: EpipolarLines
+    lam_lo: Tensor
+    lam_hi: Tensor
+    lam_mid: Tensor
+    depth_src: Tensor
+    valid: Tensor
+    depth: Tensor
+
+
+def initial_depth(
+    pix_ref: Tensor, K_ref: Tensor, K_src: Tensor, src_T_ref: Tensor, height: int, width: int
+) -> InitialDepth:
+    """Depth-range-free initial depth (Sec. 3.2, DESIGN.md 3.3).
+
+    For each reference pixel and source, the segment of the epipolar line
+    where ``d_ref > 0`` and ``d_src > 0`` is intersected with the source
+    image rectangle; its midpoint is the initial match. Sources where that
+    segment is empty are masked out. The per-source depths are fused into
+    ``D_0`` by the mean inverse depth over valid sources; a pixel seen by no
+    source takes the median of ``D_0`` over the pixels seen (1 if none is).
+
+    Args:
+        pix_ref: ``(*, 1, N, 2)`` or ``(N, 2)`` reference pixels.
+        K_ref: ``(*, 1, 3, 3)`` reference intrinsics.
+        K_src: ``(*, S, 3, 3)`` source intrinsics.
+        src_T_ref: ``(*, S, 4, 4)`` reference-to-source transforms.
+        height: source image height H.
+        width: source image width W.
+
+    Returns:
+        :class:`InitialDepth`.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 49.5], [0, 100, 39.5], [0, 0, 1]])
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([-0.1, 0.0, 0.0])
+        >>> init = initial_depth(pixel_grid(80, 100), K[None], K[None], T[None], 80, 100)
+        >>> init.depth.shape, bool((init.depth > 0).all())
+        (torch.Size([8000]), True)
+
+        Column 0 sees its ray in the source only at infinity, so it is masked:
+
+        >>> valid = init.valid.reshape(80, 100)
+        >>> valid[:, 0].any().item(), valid[:, 1:].all().item()
+        (False, True)
+    """
+    lines = epipolar_lines(pix_ref, K_ref, K_src, src_T_ref, height, width)
+    lam_in, lam_out = clip_line_to_image(lines.origin, lines.direction, height, width)
+    lo = torch.maximum(lines.lam_min, lam_in)
+    hi = torch.minimum(lines.lam_max, lam_out)
+    valid = lines.valid & (hi - lo > 1e-3)
+    zero = torch.zeros_like(lo)
+    lo = torch.where(valid, lo, zero)
+    hi = torch.where(valid, hi, zero)
+    mid = 0.5 * (lo + hi)
+    d_ref, d_src = depth_from_lam(mid, lines, K_src)
+    valid = valid & (d_ref > 0) & (d_src > 0) & torch.isfinite(d_ref) & torch.isfinite(d_src)
+    d_ref = torch.where(valid, d_ref, torch.ones_like(d_ref))
+    fused = fuse_inverse_depth(d_ref, valid.to(d_ref.dtype), dim=-2)
+    seen = valid.any(dim=-2)
+    fill = _masked_median(fused, seen)
+    fused = torch.where(seen, fused, fill.unsqueeze(-1))
+    return InitialDepth(lines, lo, hi, mid, d_ref, valid, fused)
+
+
+def _masked_median(x: Tensor, mask: Tensor) -> Tensor:
+    """Median of ``x (*, N)`` over ``mask``; 1 where the mask is empty."""
+    nan = torch.full_like(x, float("nan"))
+    med = torch.nanmedian(torch.where(mask, x, nan), dim=-1).values
+    return torch.where(torch.isnan(med), torch.ones_like(med), med)
+
+
+def point_rays(
+    pix_ref: Tensor, depth_ref: Tensor, K_ref: Tensor, ref_T_src: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Unit rays from the reference and a source camera to 3D points, in reference axes.
+
+    Args:
+        pix_ref: ``(*, N, 2)`` reference pixels.
+        depth_ref: ``(*, N)`` their depths.
+        K_ref: ``(*, 3, 3)`` reference intrinsics.
+        ref_T_src: ``(*, 4, 4)`` source-to-reference transforms.
+
+    Returns:
+        ``(r_0, r_i)``, each ``(*, N, 3)`` unit vectors.
+
+    Example:
+        >>> K = torch.eye(3); T = torch.eye(4); T[0, 3] = 1.0
+        >>> point_rays(torch.zeros(1, 2), torch.ones(1), K, T)[1]
+        tensor([[-0.7071,  0.0000,  0.7071]])
+    """
+    X = unproject(pix_ref, depth_ref, K_ref)
+    centre = ref_T_src[..., :3, 3].unsqueeze(-2)
+    r0 = torch.nn.functional.normalize(X, dim=-1)
+    ri = torch.nn.functional.normalize(X - centre, dim=-1)
+    return r0, ri
