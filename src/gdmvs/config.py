@@ -1,0 +1,173 @@
+"""The model configuration: one frozen dataclass, saved inside every weights file."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["PRESETS", "ModelConfig", "StageConfig", "preset"]
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """Sizes of one refinement stage (coarse at 1/16, fine at 1/4).
+
+    Attributes:
+        iters: GRU iterations (paper: t_c = 8, t_f = 2).
+        levels: pyramid levels L of the epipolar cost (eq. 5).
+        radius: samples r on each side of the match; M = 2r + 1.
+        feat_dim: channels of the matching features at this stage.
+        hidden_dim: GRU hidden state channels.
+        context_dim: context feature channels.
+        disp_dim: channels of the disparity feature F^d and hidden state H^d.
+    """
+
+    iters: int
+    levels: int
+    radius: int
+    feat_dim: int
+    hidden_dim: int
+    context_dim: int
+    disp_dim: int
+
+    @property
+    def cost_dim(self) -> int:
+        """Correlation channels, ``L (2r + 1)``."""
+        return self.levels * (2 * self.radius + 1)
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size of :class:`gdmvs.model.GDPoseMVS` and one flag per paper component.
+
+    Attributes:
+        coarse: the 1/16-resolution stage.
+        fine: the 1/4-resolution stage.
+        encoder_dims: channels of the shared encoder at 1/2, 1/4, 1/8, 1/16.
+        attn_dim: width of the multi-view disparity attention.
+        attn_heads: attention heads.
+        embed_dim: width of the 2D positional and of the 3D pose encodings.
+        use_pose_embedding: concatenate the 3D pose embedding before attention (Sec. 3.4).
+        use_uncertainty: feed the variance-based uncertainty U_i (eq. 6).
+        use_disparity_hidden: keep the per-source disparity hidden state H_i^d (Sec. 3.3).
+        use_multiview_attention: run the Multi-view Disparity Attention (Sec. 3.4).
+
+    Example:
+        >>> cfg = ModelConfig()
+        >>> cfg.coarse.iters, cfg.fine.iters, cfg.coarse.cost_dim
+        (8, 2, 36)
+        >>> ModelConfig.from_json(cfg.to_json()) == cfg
+        True
+    """
+
+    coarse: StageConfig = field(default_factory=lambda: StageConfig(8, 4, 4, 64, 64, 64, 64))
+    fine: StageConfig = field(default_factory=lambda: StageConfig(2, 2, 2, 32, 48, 32, 32))
+    encoder_dims: tuple[int, int, int, int] = (32, 48, 64, 96)
+    attn_dim: int = 64
+    attn_heads: int = 4
+    embed_dim: int = 16
+    use_pose_embedding: bool = True
+    use_uncertainty: bool = True
+    use_disparity_hidden: bool = True
+    use_multiview_attention: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("coarse", "fine"):
+            stage = getattr(self, name)
+            for f in dataclasses.fields(stage):
+                v = getattr(stage, f.name)
+                low = 0 if f.name in ("iters", "radius") else 1
+                if not isinstance(v, int) or v < low:
+                    raise ValueError(
+                        f"ModelConfig.{name}.{f.name}: expected an int >= {low}, got {v!r}"
+                    )
+        if self.attn_dim % self.attn_heads:
+            raise ValueError(
+                f"ModelConfig.attn_dim: expected a multiple of attn_heads={self.attn_heads}, "
+                f"got {self.attn_dim}"
+            )
+        if len(self.encoder_dims) != 4:
+            raise ValueError(
+                f"ModelConfig.encoder_dims: expected 4 ints, got {self.encoder_dims!r}"
+            )
+
+    def replace(self, **changes: Any) -> ModelConfig:
+        """A copy with some fields changed (configs are never mutated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (JSON-serialisable)."""
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        """JSON text, as stored in a weights file's metadata."""
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown fields {sorted(unknown)}")
+        kw = dict(d)
+        for name in ("coarse", "fine"):
+            if name in kw and isinstance(kw[name], dict):
+                kw[name] = StageConfig(**kw[name])
+        if "encoder_dims" in kw:
+            kw["encoder_dims"] = tuple(kw["encoder_dims"])
+        return cls(**kw)
+
+    @classmethod
+    def from_json(cls, text: str) -> ModelConfig:
+        """Inverse of :meth:`to_json`."""
+        return cls.from_dict(json.loads(text))
+
+
+def _presets() -> dict[str, ModelConfig]:
+    base = ModelConfig()
+    small = ModelConfig(
+        coarse=StageConfig(8, 4, 4, 48, 48, 48, 48),
+        fine=StageConfig(2, 2, 2, 24, 32, 24, 24),
+        encoder_dims=(24, 32, 48, 64),
+        attn_dim=48,
+        attn_heads=4,
+    )
+    pairwise = base.replace(
+        use_pose_embedding=False,
+        use_uncertainty=False,
+        use_disparity_hidden=False,
+        use_multiview_attention=False,
+    )
+    return {
+        "base": base,
+        "small": small,
+        "pairwise": pairwise,
+        "small-pairwise": small.replace(
+            use_pose_embedding=False,
+            use_uncertainty=False,
+            use_disparity_hidden=False,
+            use_multiview_attention=False,
+        ),
+    }
+
+
+PRESETS: dict[str, ModelConfig] = _presets()
+
+
+def preset(name: str) -> ModelConfig:
+    """A named configuration: ``base``, ``small``, ``pairwise`` or ``small-pairwise``.
+
+    ``pairwise`` turns every paper component off: sources are refined
+    independently and fused by weighted sum, the DispMVS-like baseline.
+
+    Example:
+        >>> preset("pairwise").use_multiview_attention
+        False
+    """
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}") from None

@@ -1,0 +1,349 @@
+"""The GD-PoseMVS network: two refinement stages over epipolar disparity flow (paper Sec. 3)."""
+
+from __future__ import annotations
+
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from gdmvs import geometry as G
+from gdmvs.attention import MultiViewDisparityAttention
+from gdmvs.config import ModelConfig, StageConfig
+from gdmvs.encoders import Encoder
+from gdmvs.refine import DisparityEncoder, UpdateBlock, convex_upsample, masked_softmax, uncertainty
+from gdmvs.sampling import EpipolarCost
+
+__all__ = ["GDPoseMVS", "ModelOutput", "scale_intrinsics"]
+
+# Positions are kept this many stage pixels inside the positive-depth segment,
+# so depths stay finite and positive near the epipole and the vanishing point.
+_EDGE_PX = 1e-2
+
+
+def scale_intrinsics(K: Tensor, factor: float) -> Tensor:
+    """Intrinsics of an image resampled by ``factor`` under the pixel-centre convention.
+
+    Pixel ``u`` of the original becomes ``(u + 0.5) * factor - 0.5``.
+
+    Args:
+        K: ``(*, 3, 3)``.
+        factor: e.g. 1/4 for a feature map at quarter resolution.
+
+    Returns:
+        ``(*, 3, 3)``.
+
+    Example:
+        >>> scale_intrinsics(torch.tensor([[8.0, 0, 7.5], [0, 8, 3.5], [0, 0, 1]]), 0.25)
+        tensor([[2.0000, 0.0000, 1.5000],
+                [0.0000, 2.0000, 0.5000],
+                [0.0000, 0.0000, 1.0000]])
+    """
+    S = torch.tensor(
+        [[factor, 0, 0.5 * factor - 0.5], [0, factor, 0.5 * factor - 0.5], [0, 0, 1]],
+        dtype=K.dtype,
+        device=K.device,
+    )
+    return S @ K
+
+
+@dataclass
+class ModelOutput:
+    """What :class:`GDPoseMVS` returns; depths in the unit of the input poses.
+
+    Attributes:
+        depth: ``(B, H, W)`` final depth.
+        confidence: ``(B, H, W)`` in [0, 1].
+        confidence_logits: ``(B, H, W)`` before the sigmoid (for training).
+        coarse_depths: per coarse iteration, ``(B, H/4, W/4)`` (padded size / 4).
+        fine_depths: per fine iteration, ``(B, H, W)``.
+        init_depth: ``(B, H/16, W/16)`` the range-free initial depth D_0.
+        scale: ``(B,)`` the scene scale the network ran in.
+    """
+
+    depth: Tensor
+    confidence: Tensor
+    confidence_logits: Tensor
+    coarse_depths: list[Tensor]
+    fine_depths: list[Tensor]
+    init_depth: Tensor
+    scale: Tensor
+
+
+@dataclass
+class _Stage:
+    """Per-forward state of one stage: geometry and the cost lookup (never on a module)."""
+
+    lines: G.EpipolarLines
+    lam_lo: Tensor
+    lam_hi: Tensor
+    valid: Tensor
+    K_ref: Tensor
+    K_src: Tensor
+    pix: Tensor
+    size: tuple[int, int]
+
+
+def _fp32(x: Tensor) -> AbstractContextManager[None]:
+    return torch.autocast(x.device.type, enabled=False)
+
+
+class _StageNet(nn.Module):
+    def __init__(self, stage: StageConfig, cfg: ModelConfig, last: bool) -> None:
+        super().__init__()
+        self.cfg, self.stage = cfg, stage
+        self.encoder = DisparityEncoder(stage, cfg.use_uncertainty, cfg.use_disparity_hidden)
+        self.mda = (
+            MultiViewDisparityAttention(
+                stage.disp_dim, cfg.attn_dim, cfg.attn_heads, cfg.embed_dim, cfg.use_pose_embedding
+            )
+            if cfg.use_multiview_attention
+            else None
+        )
+        self.update = UpdateBlock(stage, with_confidence=last)
+
+
+class GDPoseMVS(nn.Module):
+    """GD-PoseMVS: depth-range-free multi-view stereo with pose embedding.
+
+    The forward reads top to bottom: scale normalisation, features, then per
+    stage the range-free initialisation (coarse) or the previous stage's depth
+    (fine) and ``for k in range(iters)``: cost, encode, attend, update, fuse,
+    upsample.
+
+    Args:
+        config: sizes and component flags; defaults to ``ModelConfig()``.
+
+    Example:
+        >>> from gdmvs.config import preset
+        >>> net = GDPoseMVS(preset("small")).eval()
+        >>> K = torch.tensor([[40.0, 0, 23.5], [0, 40, 15.5], [0, 0, 1]]).expand(1, 3, 3, 3)
+        >>> poses = torch.eye(4).repeat(1, 3, 1, 1)
+        >>> poses[0, 1, 0, 3], poses[0, 2, 0, 3] = -0.1, 0.1
+        >>> out = net(torch.rand(1, 3, 3, 32, 48), K, poses)
+        >>> tuple(out.depth.shape), bool((out.depth > 0).all())
+        ((1, 32, 48), True)
+    """
+
+    def __init__(self, config: ModelConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or ModelConfig()
+        self.config = cfg
+        c, f = cfg.coarse, cfg.fine
+        self.fnet = Encoder(cfg.encoder_dims, c.feat_dim, f.feat_dim, "instance")
+        self.cnet = Encoder(
+            cfg.encoder_dims, c.hidden_dim + c.context_dim, f.hidden_dim + f.context_dim, "batch"
+        )
+        self.coarse = _StageNet(c, cfg, last=False)
+        self.fine = _StageNet(f, cfg, last=True)
+
+    def forward(
+        self,
+        images: Tensor,
+        K: Tensor,
+        poses: Tensor,
+        iters: tuple[int, int] | None = None,
+        return_all: bool | None = None,
+    ) -> ModelOutput:
+        """Estimate the reference depth.
+
+        Args:
+            images: ``(B, V, 3, H, W)`` in [0, 1], view 0 the reference, ``V >= 2``.
+            K: ``(B, V, 3, 3)`` intrinsics in pixels.
+            poses: ``(B, V, 4, 4)`` world-to-camera.
+            iters: ``(coarse, fine)`` iterations; defaults to the config's.
+            return_all: upsample every iteration (for the sequence loss); defaults
+                to ``self.training``.
+
+        Returns:
+            :class:`ModelOutput`.
+        """
+        cfg = self.config
+        B, V, _, H, W = images.shape
+        n_c, n_f = iters if iters is not None else (cfg.coarse.iters, cfg.fine.iters)
+        every = self.training if return_all is None else return_all
+
+        # Scale normalisation (DESIGN.md 3.2): the network runs in units of the mean baseline.
+        with _fp32(images):
+            poses = poses.float()
+            scale = G.scene_scale(poses).clamp_min(torch.finfo(torch.float32).tiny)
+            poses_n = poses.clone()
+            poses_n[..., :3, 3] = poses[..., :3, 3] / scale[:, None, None]
+            src_T_ref = G.relative_pose(poses_n[:, :1], poses_n[:, 1:])
+            ref_T_src = G.inverse_pose(src_T_ref)
+            K = K.float()
+
+        # Features on a size padded to a multiple of 16; padding right/bottom keeps K.
+        Hp, Wp = -(-H // 16) * 16, -(-W // 16) * 16
+        x = images.reshape(B * V, 3, H, W)
+        if (Hp, Wp) != (H, W):
+            x = F.pad(x, (0, Wp - W, 0, Hp - H), mode="replicate")
+        f16, f4 = self.fnet(x)
+        c16, c4 = self.cnet(x.reshape(B, V, 3, Hp, Wp)[:, 0])
+
+        with _fp32(images):
+            st_c = self._geometry(K, src_T_ref, 16, Hp // 16, Wp // 16)
+            init = G.initial_depth(st_c.pix, st_c.K_ref, st_c.K_src, src_T_ref, *st_c.size)
+            depth0 = init.depth  # (B, N)
+
+        coarse_up, _, _ = self._stage(
+            self.coarse, cfg.coarse, st_c, f16, c16, depth0, ref_T_src, n_c, every
+        )
+        with _fp32(images):
+            st_f = self._geometry(K, src_T_ref, 4, Hp // 4, Wp // 4)
+        depth_c = coarse_up[-1].detach().reshape(B, -1)
+        fine_up, fine_hidden, mask = self._stage(
+            self.fine, cfg.fine, st_f, f4, c4, depth_c, ref_T_src, n_f, every
+        )
+        conf = self.fine.update.confidence(fine_hidden)
+        conf = (
+            convex_upsample(conf, mask, 4)
+            if mask is not None
+            else F.interpolate(conf, scale_factor=4.0)
+        )
+        conf_logits = conf[:, 0, :H, :W].float()
+        s = scale[:, None, None]
+        fine = [d[:, :H, :W] * s for d in fine_up]
+        return ModelOutput(
+            depth=fine[-1],
+            confidence=torch.sigmoid(conf_logits),
+            confidence_logits=conf_logits,
+            coarse_depths=[d * s for d in coarse_up],
+            fine_depths=fine,
+            init_depth=depth0.reshape(B, *st_c.size) * s,
+            scale=scale,
+        )
+
+    @staticmethod
+    def _geometry(K: Tensor, src_T_ref: Tensor, factor: int, h: int, w: int) -> _Stage:
+        Ks = scale_intrinsics(K, 1.0 / factor)
+        K_ref, K_src = Ks[:, :1], Ks[:, 1:]
+        pix = G.pixel_grid(h, w, torch.float32, K.device)[None, None]
+        lines = G.epipolar_lines(pix, K_ref, K_src, src_T_ref, h, w)
+        lam_in, lam_out = G.clip_line_to_image(
+            lines.origin, lines.direction, h, w, margin=0.5 * max(h, w)
+        )
+        lo = torch.maximum(lines.lam_min + _EDGE_PX, lam_in)
+        hi = torch.minimum(lines.lam_max - _EDGE_PX, lam_out)
+        valid = lines.valid & (hi > lo)
+        zero = torch.zeros_like(lo)
+        lo, hi = torch.where(valid, lo, zero), torch.where(valid, hi, zero)
+        return _Stage(lines, lo, hi, valid, K_ref, K_src, pix, (h, w))
+
+    def _stage(
+        self,
+        net: _StageNet,
+        sc: StageConfig,
+        st: _Stage,
+        feats: Tensor,
+        ctx: Tensor,
+        depth: Tensor,
+        ref_T_src: Tensor,
+        iters: int,
+        every: bool,
+    ) -> tuple[list[Tensor], Tensor, Tensor | None]:
+        """Run one stage; returns x4-upsampled depths, the fused hidden state and the last mask."""
+        B, S = ref_T_src.shape[:2]
+        h, w = st.size
+        N = h * w
+        feats = feats.reshape(B, S + 1, *feats.shape[1:])
+        cost = EpipolarCost(feats[:, 0], feats[:, 1:], sc.levels, sc.radius)
+        hid, cxt = ctx[:, : sc.hidden_dim], ctx[:, sc.hidden_dim :]
+        hidden = torch.tanh(hid).repeat_interleave(S, dim=0)
+        context = torch.relu(cxt).repeat_interleave(S, dim=0)
+        disp_hidden = (
+            torch.zeros(B * S, sc.disp_dim, h, w, dtype=hidden.dtype, device=hidden.device)
+            if self.config.use_disparity_hidden
+            else None
+        )
+        valid = st.valid
+        validf = valid.to(feats.dtype).reshape(B * S, 1, h, w)
+        with _fp32(feats):
+            lam0 = G.lam_from_depth(depth[:, None], st.lines, st.K_src, st.lam_lo, st.lam_hi)
+        pose_static = self._pose_static(ref_T_src, N) if self.config.use_pose_embedding else None
+
+        outputs: list[Tensor] = []
+        mask: Tensor | None = None
+        fused_h = torch.tanh(hid)
+        for k in range(iters):
+            with _fp32(feats):
+                lam = G.lam_from_depth(
+                    depth.detach()[:, None], st.lines, st.K_src, st.lam_lo, st.lam_hi
+                )
+                flow = lam - lam0  # eq. 1
+                corr = cost(st.lines.origin, st.lines.direction, lam)  # (B, S, LM, N)
+                pose = (
+                    self._pose_dynamic(st, depth.detach(), lam, ref_T_src, pose_static)
+                    if pose_static is not None
+                    else None
+                )
+            unc = uncertainty(corr, sc.levels) if self.config.use_uncertainty else None
+            flow_in = torch.cat(
+                [(flow / 8).reshape(B * S, 1, h, w).to(validf.dtype), validf], dim=1
+            )
+            disp, disp_hidden = net.encoder(
+                corr.reshape(B * S, -1, h, w).to(validf.dtype),
+                unc.reshape(B * S, -1, h, w).to(validf.dtype) if unc is not None else None,
+                flow_in,
+                disp_hidden,
+            )
+            if net.mda is not None:
+                tokens = disp.reshape(B, S, -1, N).transpose(-1, -2)
+                tokens = net.mda(tokens, (h, w), pose)
+                disp = tokens.transpose(-1, -2).reshape(B * S, -1, h, w)
+            hidden, delta, logit = net.update(hidden, disp, context, flow_in)
+
+            with _fp32(feats):
+                lam_new = torch.minimum(
+                    torch.maximum(lam + delta.float().reshape(B, S, N), st.lam_lo), st.lam_hi
+                )
+                d_src, _ = G.depth_from_lam(lam_new, st.lines, st.K_src)
+                ok = valid & (d_src > 0) & torch.isfinite(d_src)
+                prev = depth.unsqueeze(1).expand_as(d_src)
+                d_src = torch.where(ok, d_src, prev)
+                weight = masked_softmax(logit.float().reshape(B, S, N), ok, dim=1)
+                inv = (weight / d_src).sum(1)
+                seen = ok.any(1)
+                inv = torch.where(seen, inv, 1.0 / depth)
+                depth = 1.0 / inv
+            wh = weight.to(hidden.dtype).reshape(B, S, 1, h, w)
+            fused_h = (wh * hidden.reshape(B, S, -1, h, w)).sum(1)
+            fused_h = torch.where(
+                seen.reshape(B, 1, h, w), fused_h, hidden.reshape(B, S, -1, h, w).mean(1)
+            )
+            if every or k == iters - 1:
+                mask = net.update.upsample_mask(fused_h)
+                up = convex_upsample(inv.reshape(B, 1, h, w), mask.float(), 4)
+                outputs.append(1.0 / up[:, 0])
+        if iters == 0:
+            up = F.interpolate(1.0 / depth.reshape(B, 1, h, w), scale_factor=4.0, mode="bilinear")
+            outputs.append(1.0 / up[:, 0])
+        return outputs, fused_h, mask
+
+    @staticmethod
+    def _pose_static(ref_T_src: Tensor, N: int) -> Tensor:
+        """Per source: pose distance (eq. 8) and angle between optical axes, ``(B, S, N, 2)``."""
+        src_T_ref = G.inverse_pose(ref_T_src)
+        dist = G.relative_pose_distance(src_T_ref)
+        # The source's optical axis in reference axes is the third column of R_ref_src.
+        cos = ref_T_src[..., 2, 2].clamp(-1, 1)
+        angle = torch.arccos(cos)
+        return torch.stack([dist, angle], dim=-1)[:, :, None].expand(-1, -1, N, -1)
+
+    @staticmethod
+    def _pose_dynamic(
+        st: _Stage, depth: Tensor, lam: Tensor, ref_T_src: Tensor, static: Tensor
+    ) -> Tensor:
+        """Per pixel and source: match, inverse depths and unit rays, ``(B, S, N, 12)``."""
+        h, w = st.size
+        match = st.lines.origin + lam.unsqueeze(-1) * st.lines.direction
+        size = torch.tensor([w, h], dtype=match.dtype, device=match.device)
+        match_n = (2 * (match + 0.5) / size - 1).clamp(-2, 2)
+        d_ref = depth[:, None].expand_as(lam)
+        _, d_src = G.match_from_depth(d_ref, st.lines.ray, st.lines.t, st.K_src)
+        inv_r = (1.0 / d_ref).clamp(0, 100)
+        inv_s = (1.0 / d_src.clamp_min(1e-2)).clamp(0, 100)
+        r0, ri = G.point_rays(st.pix.expand(*lam.shape, 2), d_ref, st.K_ref, ref_T_src)
+        return torch.cat([static, match_n, inv_r[..., None], inv_s[..., None], r0, ri], dim=-1)
