@@ -55,6 +55,7 @@ class Encoder(nn.Module):
         norm: normalisation of the trunk.
 
     Example:
+        >>> import torch
         >>> enc = Encoder((8, 8, 16, 16), 12, 6, "instance")
         >>> c, f = enc(torch.rand(2, 3, 32, 48))
         >>> tuple(c.shape), tuple(f.shape)
