@@ -3,7 +3,10 @@
 A RAFT-style residual trunk down to 1/16 and a small top-down path gives
 outputs at 1/16 (coarse stage) and 1/4 (fine stage). The same class serves
 both encoders: instance norm for the matching features, which must be
-comparable across views, and batch norm for the reference context.
+comparable across views, and group norm for the reference context (DESIGN.md
+suggests batch norm, as DispMVS; group norm keeps every sample independent of
+its batch, so DistributedDataParallel on CPU gives the gradients of one
+process on the whole batch; SyncBatchNorm exists for CUDA only).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from torch import Tensor, nn
 
 __all__ = ["Encoder", "ResidualBlock"]
 
-Norm = Literal["instance", "batch", "none"]
+Norm = Literal["instance", "batch", "group", "none"]
 
 
 def _norm(kind: Norm, ch: int) -> nn.Module:
@@ -23,6 +26,8 @@ def _norm(kind: Norm, ch: int) -> nn.Module:
         return nn.InstanceNorm2d(ch)
     if kind == "batch":
         return nn.BatchNorm2d(ch)
+    if kind == "group":
+        return nn.GroupNorm(min(8, ch), ch)
     return nn.Identity()
 
 

@@ -134,7 +134,7 @@ class GDPoseMVS(nn.Module):
         c, f = cfg.coarse, cfg.fine
         self.fnet = Encoder(cfg.encoder_dims, c.feat_dim, f.feat_dim, "instance")
         self.cnet = Encoder(
-            cfg.encoder_dims, c.hidden_dim + c.context_dim, f.hidden_dim + f.context_dim, "batch"
+            cfg.encoder_dims, c.hidden_dim + c.context_dim, f.hidden_dim + f.context_dim, "group"
         )
         self.coarse = _StageNet(c, cfg, last=False)
         self.fine = _StageNet(f, cfg, last=True)

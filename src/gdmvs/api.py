@@ -1,0 +1,415 @@
+"""The public entry point: :func:`estimate_depth` and :class:`DepthPredictor`.
+
+Inputs follow docs/conventions.md and are checked before anything runs;
+every mistake raises :class:`~gdmvs.errors.InputError` (a ``ValueError``) or
+:class:`~gdmvs.errors.InputTypeError` (a ``TypeError``) naming the argument,
+the view and what was expected.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from gdmvs.errors import InputError, InputTypeError, check_finite
+from gdmvs.geometry import camera_centers
+from gdmvs.model import GDPoseMVS
+from gdmvs.weights import load_model
+
+__all__ = ["MIN_IMAGE_SIZE", "DepthPredictor", "DepthResult", "estimate_depth", "prepare_inputs"]
+
+MIN_IMAGE_SIZE = 32
+"""Smallest image side the network accepts (the coarse stage runs at 1/16)."""
+
+ArrayLike = Any  # torch.Tensor or numpy.ndarray; checked at run time
+
+
+@dataclass(frozen=True)
+class DepthResult:
+    """Depth of the reference view, at the input resolution.
+
+    Shapes are ``(H, W)`` for single inputs and ``(B, H, W)`` for batches.
+
+    Attributes:
+        depth: metric z-depth in the reference camera, in the unit of the
+            poses' translations; positive and finite everywhere.
+        confidence: in [0, 1], the network's estimate that the depth is within
+            5% (in inverse depth).
+        iterations: when asked for, the depth after every iteration, coarse
+            then fine, each upsampled to the input resolution; else empty.
+        scale: the scene scale (mean reference-source baseline) the network
+            ran in, ``()`` or ``(B,)``.
+    """
+
+    depth: Tensor
+    confidence: Tensor
+    iterations: tuple[Tensor, ...]
+    scale: Tensor
+
+
+def _to_tensor(x: object, arg: str, view: int | None = None) -> Tensor:
+    if isinstance(x, Tensor):
+        return x
+    if isinstance(x, np.ndarray):
+        if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
+            raise InputTypeError(arg, "a numeric array", x, view)
+        return torch.from_numpy(np.ascontiguousarray(x))
+    if isinstance(x, str | os.PathLike):
+        raise InputTypeError(
+            arg,
+            "an image array (torch or numpy), not a path: load it first with gdmvs.io.load_image",
+            x,
+            view,
+        )
+    raise InputTypeError(arg, "a torch.Tensor or numpy.ndarray", x, view)
+
+
+def _image(x: object, arg: str, view: int | None, batched: bool) -> Tensor:
+    """One image (or a batch of images) as float ``(B, 3, H, W)`` in [0, 1]."""
+    is_numpy = isinstance(x, np.ndarray)
+    t = _to_tensor(x, arg, view)
+    want = 4 if batched else 3
+    layout = (
+        ("(B, H, W, 3)" if batched else "(H, W, 3)")
+        if is_numpy
+        else ("(B, 3, H, W)" if batched else "(3, H, W)")
+    )
+    if t.ndim != want:
+        raise InputError(arg, f"an image of shape {layout}", f"shape {tuple(t.shape)}", view)
+    if not batched:
+        t = t[None]
+    if is_numpy:
+        t = t.permute(0, 3, 1, 2)
+    channels = t.shape[1]
+    if channels != 3:
+        raise InputError(
+            arg, f"3 colour channels (RGB) in layout {layout}", f"{channels} channels", view
+        )
+    if t.dtype == torch.uint8:
+        return t.float() / 255.0
+    if not t.is_floating_point():
+        raise InputError(arg, "uint8 or floating values", f"dtype {t.dtype}", view)
+    t = t.float()
+    check_finite(t, arg if view is None else f"{arg}[{view}]")
+    lo, hi = float(t.min()), float(t.max())
+    if lo < -1e-3 or hi > 1 + 1e-3:
+        raise InputError(
+            arg,
+            "floating values in [0, 1] (or uint8 0..255)",
+            f"values in [{lo:.3g}, {hi:.3g}]",
+            view,
+        )
+    return t.clamp(0, 1)
+
+
+def _sources(srcs: object, batched: bool) -> list[Tensor]:
+    if isinstance(srcs, Tensor | np.ndarray):
+        t = srcs
+        want = 5 if batched else 4
+        if t.ndim != want:
+            layout = "(B, S, 3, H, W)" if batched else "(S, 3, H, W)"
+            if isinstance(srcs, np.ndarray):
+                layout = "(B, S, H, W, 3)" if batched else "(S, H, W, 3)"
+            raise InputError(
+                "srcs", f"a stack of source images {layout} or a list", f"shape {tuple(t.shape)}"
+            )
+        items: list[object] = [t[:, i] for i in range(t.shape[1])] if batched else list(t)
+    elif isinstance(srcs, Sequence) and not isinstance(srcs, str | bytes):
+        items = list(srcs)
+    else:
+        raise InputTypeError("srcs", "a list of source images or a stacked array", srcs)
+    if not items:
+        raise InputError("srcs", "at least one source image", "none")
+    return [_image(x, "srcs", i, batched) for i, x in enumerate(items)]
+
+
+def _matrices(x: object, arg: str, n: int, views: int, batch: int) -> Tensor:
+    """K or poses as float64 ``(B, V, n, n)``."""
+    t = _to_tensor(x, arg)
+    if not t.is_floating_point() and t.dtype not in (torch.int32, torch.int64):
+        raise InputError(arg, "floating values", f"dtype {t.dtype}")
+    t = t.double()
+    shape = tuple(t.shape)
+    if t.ndim < 2 or shape[-2:] != (n, n):
+        raise InputError(arg, f"matrices of shape (..., {n}, {n})", f"shape {shape}")
+    if t.ndim == 2 and arg == "K":
+        t = t.expand(views, n, n)
+    if t.ndim == 3:
+        t = t.expand(batch, *t.shape)
+    if t.ndim != 4:
+        raise InputError(
+            arg, f"shape ({n}, {n}), (V, {n}, {n}) or (B, V, {n}, {n})", f"shape {shape}"
+        )
+    if t.shape[1] != views:
+        raise InputError(
+            arg,
+            f"one matrix per view ({views} = 1 reference + {views - 1} sources)",
+            f"{t.shape[1]}",
+        )
+    if t.shape[0] != batch:
+        raise InputError(arg, f"batch size {batch} as the images", f"{t.shape[0]}")
+    check_finite(t.transpose(0, 1), arg, view_dim=0)
+    return t
+
+
+def _check_intrinsics(K: Tensor) -> None:
+    for v in range(K.shape[1]):
+        k = K[:, v]
+        if not torch.allclose(k[:, 2], k.new_tensor([0.0, 0.0, 1.0]).expand(k.shape[0], 3)):
+            raise InputError("K", "a last row of 0 0 1", str(k[0, 2].tolist()), v)
+        if bool((k[:, 0, 0] <= 0).any() or (k[:, 1, 1] <= 0).any()):
+            raise InputError(
+                "K",
+                "an invertible intrinsic matrix with fx > 0 and fy > 0",
+                f"fx, fy = {k[0, 0, 0].item():g}, {k[0, 1, 1].item():g}",
+                v,
+            )
+
+
+def _check_poses(P: Tensor) -> None:
+    bottom = P.new_tensor([0.0, 0.0, 0.0, 1.0])
+    eye = torch.eye(3, dtype=P.dtype)
+    for v in range(P.shape[1]):
+        p = P[:, v]
+        if not torch.allclose(p[:, 3], bottom.expand(p.shape[0], 4), atol=1e-6):
+            raise InputError(
+                "poses",
+                "4x4 world-to-camera matrices with bottom row 0 0 0 1",
+                str(p[0, 3].tolist()),
+                v,
+            )
+        R = p[:, :3, :3]
+        err = float((R @ R.transpose(-1, -2) - eye).abs().max())
+        if err > 1e-3:
+            raise InputError(
+                "poses", "a rotation block R with R R^T = I", f"max |R R^T - I| = {err:.3g}", v
+            )
+        det = torch.linalg.det(R)
+        if bool((det < 0).any()):
+            raise InputError(
+                "poses",
+                "a rotation with det(R) = +1",
+                f"det(R) = {float(det.min()):.3g} (a reflection)",
+                v,
+            )
+    C = camera_centers(P)
+    baselines = (C[:, 1:] - C[:, :1]).norm(dim=-1)  # (B, S)
+    tol = 1e-6 * baselines.amax(dim=1, keepdim=True).clamp_min(1e-300)
+    zero = baselines <= tol
+    if bool(zero.any()):
+        v = int(torch.nonzero(zero.any(dim=0))[0]) + 1
+        raise InputError(
+            "poses",
+            "a source camera centre away from the reference's (pure rotation has no depth)",
+            "a zero baseline",
+            v,
+        )
+
+
+def prepare_inputs(
+    ref: ArrayLike, srcs: ArrayLike, K: ArrayLike, poses: ArrayLike
+) -> tuple[Tensor, Tensor, Tensor, bool]:
+    """Check and convert user inputs to the network's batched float tensors.
+
+    Args:
+        ref: reference image: torch ``(3, H, W)`` / ``(B, 3, H, W)`` float in
+            [0, 1], or numpy ``uint8`` ``(H, W, 3)`` / ``(B, H, W, 3)``.
+        srcs: a list of source images like ``ref``, or one stacked array.
+        K: ``(3, 3)`` shared, ``(V, 3, 3)`` or ``(B, V, 3, 3)`` intrinsics in pixels.
+        poses: ``(V, 4, 4)`` or ``(B, V, 4, 4)`` world-to-camera poses.
+
+    Returns:
+        ``(images (B, V, 3, H, W), K (B, V, 3, 3), poses (B, V, 4, 4), batched)``,
+        float32 on the CPU (or the inputs' device).
+
+    Raises:
+        InputError: a bad value, shape or camera, naming the argument and view.
+        InputTypeError: a path, list or other non-array where an array belongs.
+
+    Example:
+        >>> import numpy as np
+        >>> ref = np.zeros((48, 64, 3), np.uint8)
+        >>> K = np.array([[50.0, 0, 31.5], [0, 50, 23.5], [0, 0, 1]])
+        >>> poses = np.stack([np.eye(4), np.eye(4)]); poses[1, 0, 3] = -0.1
+        >>> images, K_b, P_b, batched = prepare_inputs(ref, [ref], K, poses)
+        >>> tuple(images.shape), tuple(K_b.shape), batched
+        ((1, 2, 3, 48, 64), (1, 2, 3, 3), False)
+        >>> prepare_inputs(ref, [ref[:, :, :1]], K, poses)
+        Traceback (most recent call last):
+        ...
+        gdmvs.errors.InputError: srcs[0]: expected 3 colour channels (RGB) in layout (H, W, 3), got 1
+    """
+    batched = (isinstance(ref, Tensor) and ref.ndim == 4) or (
+        isinstance(ref, np.ndarray) and ref.ndim == 4
+    )
+    r = _image(ref, "ref", None, batched)
+    s = _sources(srcs, batched)
+    B, _, H, W = r.shape
+    for i, x in enumerate(s):
+        if x.shape != r.shape:
+            raise InputError(
+                "srcs",
+                f"the reference's shape (B={B}, H={H}, W={W})",
+                f"(B={x.shape[0]}, H={x.shape[2]}, W={x.shape[3]})",
+                i,
+            )
+    if min(H, W) < MIN_IMAGE_SIZE:
+        raise InputError(
+            "ref", f"images of at least {MIN_IMAGE_SIZE}x{MIN_IMAGE_SIZE} pixels", f"{H}x{W}"
+        )
+    V = 1 + len(s)
+    Kt = _matrices(K, "K", 3, V, B)
+    Pt = _matrices(poses, "poses", 4, V, B)
+    _check_intrinsics(Kt)
+    _check_poses(Pt)
+    images = torch.stack([r, *s], dim=1)
+    return images, Kt.float().to(images.device), Pt.float().to(images.device), batched
+
+
+class DepthPredictor:
+    """Load a model once and estimate depth for many scenes.
+
+    Args:
+        weights: a gdmvs ``.safetensors`` file; ``None`` uses the bundled weights.
+        model: an already built :class:`GDPoseMVS` (instead of ``weights``).
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``...; default: the model's
+            device, else CPU.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> from gdmvs.config import preset
+        >>> pred = DepthPredictor(model=GDPoseMVS(preset("small")))
+        >>> pred.device
+        device(type='cpu')
+    """
+
+    def __init__(
+        self,
+        weights: str | os.PathLike[str] | None = None,
+        model: GDPoseMVS | None = None,
+        device: str | torch.device | None = None,
+    ) -> None:
+        if model is not None and weights is not None:
+            raise InputError("weights", "either weights or model, not both", "both")
+        if model is not None and not isinstance(model, GDPoseMVS):
+            raise InputTypeError("model", "a gdmvs.GDPoseMVS", model)
+        if weights is not None and not isinstance(weights, str | os.PathLike):
+            raise InputTypeError("weights", "a path to a .safetensors file", weights)
+        if model is None:
+            model = load_model(weights)
+        if device is None:
+            device = next(model.parameters()).device
+        self.device = torch.device(device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise InputError("device", "an available device", "cuda, but torch sees no CUDA device")
+        self.model = model.to(self.device)
+
+    def __call__(
+        self,
+        ref: ArrayLike,
+        srcs: ArrayLike,
+        K: ArrayLike,
+        poses: ArrayLike,
+        *,
+        iters: tuple[int, int] | None = None,
+        return_iterations: bool = False,
+    ) -> DepthResult:
+        """Estimate the reference depth; see :func:`estimate_depth`."""
+        images, Kt, Pt, batched = prepare_inputs(ref, srcs, K, poses)
+        if iters is not None and (len(iters) != 2 or min(iters) < 0):
+            raise InputError("iters", "(coarse, fine) iteration counts, each >= 0", str(iters))
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            with torch.inference_mode():
+                out = self.model(
+                    images.to(self.device),
+                    Kt.to(self.device),
+                    Pt.to(self.device),
+                    iters=iters,
+                    return_all=return_iterations,
+                )
+        finally:
+            self.model.train(was_training)
+        H, W = images.shape[-2:]
+        its: tuple[Tensor, ...] = ()
+        if return_iterations:
+            ups = [
+                1.0
+                / F.interpolate(
+                    1.0 / d[:, None], scale_factor=4.0, mode="bilinear", align_corners=False
+                )[:, 0, :H, :W]
+                for d in out.coarse_depths
+            ]
+            its = tuple(ups + list(out.fine_depths))
+        depth, conf, scale = out.depth, out.confidence, out.scale
+        if not batched:
+            depth, conf, scale = depth[0], conf[0], scale[0]
+            its = tuple(d[0] for d in its)
+        return DepthResult(depth=depth, confidence=conf, iterations=its, scale=scale)
+
+
+def estimate_depth(
+    ref: ArrayLike,
+    srcs: ArrayLike,
+    K: ArrayLike,
+    poses: ArrayLike,
+    *,
+    weights: str | os.PathLike[str] | None = None,
+    model: GDPoseMVS | None = None,
+    iters: tuple[int, int] | None = None,
+    device: str | torch.device | None = None,
+    return_iterations: bool = False,
+) -> DepthResult:
+    """Estimate the metric depth of a reference view from calibrated source views.
+
+    No depth range, near/far plane or scene bound is needed or accepted: the
+    search range along each epipolar line comes from the cameras alone, and
+    translations are normalised by the mean baseline, so multiplying every
+    translation by ``s`` multiplies the depth by ``s``.
+
+    Args:
+        ref: reference image: torch ``(3, H, W)`` / ``(B, 3, H, W)`` float in
+            [0, 1], or numpy ``uint8`` ``(H, W, 3)`` / ``(B, H, W, 3)``.
+        srcs: source images like ``ref``: a list, or one stacked array
+            (``(S, 3, H, W)`` torch, ``(S, H, W, 3)`` numpy; with a leading ``B``
+            when batched).
+        K: intrinsics in pixels, ``(3, 3)`` shared or ``(V, 3, 3)`` / ``(B, V, 3, 3)``
+            per view (reference first); pixel centres at integer coordinates.
+        poses: world-to-camera ``(V, 4, 4)`` / ``(B, V, 4, 4)``, OpenCV axes.
+        weights: a gdmvs ``.safetensors`` file; ``None`` uses the bundled weights.
+        model: a :class:`GDPoseMVS` to use instead of loading weights.
+        iters: ``(coarse, fine)`` iterations; default the model's (8, 2).
+        device: where to run (``"cuda"`` if asked, else the model's device or CPU).
+        return_iterations: also return every iteration's depth.
+
+    Returns:
+        :class:`DepthResult`, on ``device``; inputs are never modified.
+
+    Raises:
+        InputError: bad shapes, values or cameras (the message names the
+            argument, the view and what was expected).
+        InputTypeError: a path or other non-array where an array belongs.
+        WeightsError: the weights file cannot be used.
+
+    Example:
+        >>> import torch
+        >>> from gdmvs.config import preset
+        >>> from gdmvs.data.synthetic import render_scene
+        >>> s = render_scene(0, 48, 64, num_views=3)
+        >>> net = GDPoseMVS(preset("small"))
+        >>> res = estimate_depth(s.images[0], s.images[1:], s.K, s.poses, model=net)
+        >>> tuple(res.depth.shape), bool((res.depth > 0).all())
+        ((48, 64), True)
+
+    For repeated calls, load the model once with :class:`DepthPredictor`.
+    """
+    predictor = DepthPredictor(weights=weights, model=model, device=device)
+    return predictor(ref, srcs, K, poses, iters=iters, return_iterations=return_iterations)

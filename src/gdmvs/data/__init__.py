@@ -1,0 +1,1 @@
+"""Training and evaluation data: procedural synthetic scenes and dataset readers."""

@@ -1,0 +1,477 @@
+"""Training: the sequence loss of eq. 9, the loop, checkpoints, resume and DDP.
+
+Run ``gdmvs train`` (one process) or ``torchrun --nproc-per-node N -m gdmvs
+train ...`` (DistributedDataParallel; gloo on CPU, nccl on GPU). Each rank
+takes its slice of every global batch, so N processes with batch ``b``
+compute the gradients of one process with batch ``N b``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from gdmvs.config import ModelConfig, preset
+from gdmvs.model import GDPoseMVS, ModelOutput
+from gdmvs.weights import load_model, save_model
+
+__all__ = [
+    "TrainConfig",
+    "evaluate",
+    "normalized_inverse_depth",
+    "sequence_loss",
+    "train",
+]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; saved beside its checkpoints.
+
+    Attributes:
+        out: run folder (checkpoints, CSV log, config).
+        data: ``"synthetic"`` or a dataset root (MVSNet layout, see ``dataset``).
+        dataset: ``"synthetic"``, ``"dtu"``, ``"blendedmvs"`` or ``"mvsnet"``.
+        preset: model preset name (``gdmvs.config.PRESETS``).
+        epochs: paper: 16.
+        steps_per_epoch: optimiser steps per epoch.
+        batch_size: global batch (split across ranks).
+        lr: paper: 2e-4, halved every ``lr_halve_every`` epochs.
+        lr_halve_every: paper: 4.
+        weight_decay: AdamW weight decay.
+        grad_clip: max gradient norm.
+        gamma: sequence-loss decay (eq. 9).
+        conf_weight: weight of the confidence BCE term.
+        num_views: views per sample (reference + sources).
+        height: training image height (synthetic).
+        width: training image width (synthetic).
+        seed: seeds the model init and the data order.
+        bf16: autocast to bfloat16.
+        device: ``"cpu"``, ``"cuda"`` or ``None`` for cuda when available.
+        eval_every: held-out evaluation every this many steps (0: only at the end).
+        eval_scenes: held-out synthetic scenes used by that evaluation.
+        checkpoint_every: write a checkpoint every this many steps (0: each epoch).
+        num_workers: data-loading worker processes.
+        iters: ``(coarse, fine)`` iterations during training.
+        model: an explicit model configuration (overrides ``preset``).
+    """
+
+    out: str = "runs/train"
+    data: str = "synthetic"
+    dataset: str = "synthetic"
+    preset: str = "small"
+    epochs: int = 16
+    steps_per_epoch: int = 250
+    batch_size: int = 4
+    lr: float = 2e-4
+    lr_halve_every: int = 4
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    gamma: float = 0.9
+    conf_weight: float = 0.1
+    num_views: int = 5
+    height: int = 128
+    width: int = 160
+    seed: int = 0
+    bf16: bool = False
+    device: str | None = None
+    eval_every: int = 0
+    eval_scenes: int = 8
+    checkpoint_every: int = 0
+    num_workers: int = 0
+    iters: tuple[int, int] = (8, 2)
+    model: ModelConfig | None = None
+
+
+def normalized_inverse_depth(depth: Tensor, gt: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """Normalise inverse depths by the ground truth's own inverse-depth range (per sample).
+
+    The only place a depth range appears in gdmvs: the training loss (eq. 9).
+
+    Args:
+        depth: ``(B, H, W)`` predictions.
+        gt: ``(B, H, W)`` ground truth.
+        valid: ``(B, H, W)`` bool, where ``gt > 0``.
+
+    Returns:
+        ``(pred_n, gt_n)``, each ``(B, H, W)``; the ground truth maps to [0, 1].
+
+    Example:
+        >>> gt = torch.tensor([[[1.0, 2.0]]]); v = gt > 0
+        >>> normalized_inverse_depth(gt, gt, v)[1]
+        tensor([[[1., 0.]]])
+    """
+    inv_gt = torch.where(valid, 1.0 / gt.clamp_min(1e-12), torch.zeros_like(gt))
+    big = torch.finfo(gt.dtype).max
+    lo = torch.where(valid, inv_gt, torch.full_like(gt, big)).flatten(1).amin(1)
+    hi = inv_gt.flatten(1).amax(1)
+    span = (hi - lo).clamp_min(1e-6 * hi.clamp_min(1e-12))[:, None, None]
+    lo = lo[:, None, None]
+    return (1.0 / depth.clamp_min(1e-12) - lo) / span, (inv_gt - lo) / span
+
+
+def _downsample_gt(gt: Tensor, size: tuple[int, int]) -> Tensor:
+    """Nearest ground truth at the centres of a coarser grid (``(B, H, W) -> (B, h, w)``)."""
+    H, W = gt.shape[-2:]
+    h, w = size
+    ys = ((torch.arange(h, device=gt.device) + 0.5) * H / h).long().clamp_max(H - 1)
+    xs = ((torch.arange(w, device=gt.device) + 0.5) * W / w).long().clamp_max(W - 1)
+    return gt[:, ys][:, :, xs]
+
+
+def sequence_loss(
+    out: ModelOutput, gt: Tensor, gamma: float = 0.9, conf_weight: float = 0.1
+) -> tuple[Tensor, dict[str, float]]:
+    """L1 on normalised inverse depth over every iteration of both stages (eq. 9).
+
+    Iteration ``k`` of each stage (from 0) weighs ``gamma^k``, as the paper
+    writes it. The loss is a mean over samples of per-sample means, so a
+    batch split across processes averages to the same value. A confidence
+    head is trained beside it: BCE against "inverse-depth error below 5%".
+
+    Args:
+        out: the model's output in training mode (every iteration upsampled).
+        gt: ``(B, H, W)`` ground-truth depth, 0 where unknown.
+        gamma: decay.
+        conf_weight: weight of the confidence term.
+
+    Returns:
+        ``(loss, parts)``: the scalar loss and its parts as floats.
+    """
+    total = gt.new_zeros(())
+    parts: dict[str, float] = {}
+    for name, preds in (("coarse", out.coarse_depths), ("fine", out.fine_depths)):
+        for k, pred in enumerate(preds):
+            H, W = pred.shape[-2:]
+            g = gt if gt.shape[-2:] == (H, W) else _downsample_gt(gt, (H, W))
+            valid = g > 0
+            pn, gn = normalized_inverse_depth(pred.float(), g, valid)
+            err = ((pn - gn).abs() * valid).flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)
+            term = err.mean()
+            total = total + gamma**k * term
+            parts[f"{name}_{k}"] = float(term.detach())
+    valid = gt > 0
+    rel = ((1.0 / out.depth.detach().clamp_min(1e-12)) * gt - 1).abs()
+    target = (rel < 0.05).float()
+    bce = F.binary_cross_entropy_with_logits(out.confidence_logits, target, reduction="none")
+    conf = ((bce * valid).flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)).mean()
+    parts["confidence"] = float(conf.detach())
+    total = total + conf_weight * conf
+    parts["loss"] = float(total.detach())
+    return total, parts
+
+
+@torch.no_grad()
+def evaluate(
+    model: GDPoseMVS, scenes: Sequence[Any], device: torch.device, bf16: bool = False
+) -> dict[str, float]:
+    """AbsRel and delta < 1.05 of the reference depth over held-out scenes.
+
+    Args:
+        model: the network (put in eval mode for the call).
+        scenes: objects with ``images (V,3,H,W)``, ``K``, ``poses``, ``depths (V,H,W)``.
+        device: where to run.
+        bf16: autocast to bfloat16.
+
+    Returns:
+        ``{"abs_rel": ..., "delta_1.05": ...}`` pooled over all valid pixels.
+    """
+    was = model.training
+    model.eval()
+    abs_rel, inside, count = 0.0, 0.0, 0
+    for s in scenes:
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = model(s.images[None].to(device), s.K[None].to(device), s.poses[None].to(device))
+        pred, gt = out.depth[0].float().cpu(), s.depths[0]
+        valid = gt > 0
+        ratio = pred[valid] / gt[valid]
+        abs_rel += float((ratio - 1).abs().sum())
+        inside += float((torch.maximum(ratio, 1 / ratio) < 1.05).sum())
+        count += int(valid.sum())
+    model.train(was)
+    return {"abs_rel": abs_rel / max(count, 1), "delta_1.05": inside / max(count, 1)}
+
+
+class _Dist:
+    """Rank and world size from torchrun's environment; process group set up on demand."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.enabled = self.world > 1
+        if self.enabled and not torch.distributed.is_initialized():
+            backend = "nccl" if device.type == "cuda" else "gloo"
+            torch.distributed.init_process_group(backend)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def close(self) -> None:
+        if self.enabled and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _device(cfg: TrainConfig) -> torch.device:
+    if cfg.device:
+        dev = torch.device(cfg.device)
+    else:
+        dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if dev.type == "cuda" and "LOCAL_RANK" in os.environ:
+        dev = torch.device("cuda", int(os.environ["LOCAL_RANK"]))
+        torch.cuda.set_device(dev)
+    return dev
+
+
+def _make_dataset(cfg: TrainConfig) -> torch.utils.data.Dataset[dict[str, Tensor]]:
+    if cfg.dataset == "synthetic":
+        from gdmvs.data.synthetic import SyntheticDataset
+
+        length = cfg.epochs * cfg.steps_per_epoch * cfg.batch_size
+        return SyntheticDataset(length, cfg.height, cfg.width, cfg.num_views)
+    from gdmvs.data import datasets
+
+    if cfg.dataset == "dtu":
+        return datasets.DTUDataset(cfg.data, split="train", num_views=cfg.num_views)
+    if cfg.dataset == "blendedmvs":
+        return datasets.BlendedMVSDataset(cfg.data, num_views=cfg.num_views)
+    if cfg.dataset == "mvsnet":
+        return datasets.MVSDataset(cfg.data, num_views=cfg.num_views)
+    raise ValueError(
+        f"dataset: expected synthetic, dtu, blendedmvs or mvsnet, got {cfg.dataset!r}"
+    )
+
+
+def _batch_indices(cfg: TrainConfig, n_items: int, step: int, rank: int, world: int) -> list[int]:
+    """This rank's sample indices for a global step.
+
+    Synthetic items are all distinct scenes, taken in order; a real dataset
+    is visited in a seeded permutation per epoch.
+    """
+    local = cfg.batch_size // world
+    first = step * cfg.batch_size + rank * local
+    if cfg.dataset == "synthetic":
+        return list(range(first, first + local))
+    epoch, within = divmod(step, cfg.steps_per_epoch)
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+    reps = math.ceil(cfg.steps_per_epoch * cfg.batch_size / n_items)
+    perm = torch.cat([torch.randperm(n_items, generator=g) for _ in range(reps)])
+    start = within * cfg.batch_size + rank * local
+    return [int(i) for i in perm[start : start + local]]
+
+
+def _collate(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+    return {k: torch.stack([it[k] for it in items]) for k in items[0]}
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    return cfg.lr * 0.5 ** ((step // cfg.steps_per_epoch) // cfg.lr_halve_every)
+
+
+def _save_optimizer(opt: torch.optim.Optimizer, step: int, path: Path) -> None:
+    """Optimizer state and RNG state as safetensors (no pickle), written atomically."""
+    state = opt.state_dict()
+    tensors: dict[str, Tensor] = {"rng_cpu": torch.get_rng_state()}
+    scalars: dict[str, Any] = {}
+    for pid, st in state["state"].items():
+        for k, v in st.items():
+            if isinstance(v, Tensor):
+                tensors[f"state.{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars[f"{pid}.{k}"] = v
+    meta = {
+        "param_groups": json.dumps(state["param_groups"]),
+        "scalars": json.dumps(scalars),
+        "step": str(step),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=meta)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> int:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+    tensors = load_file(str(path))
+    torch.set_rng_state(tensors.pop("rng_cpu"))
+    state: dict[int, dict[str, Any]] = {}
+    for name, v in tensors.items():
+        _, pid, k = name.split(".", 2)
+        state.setdefault(int(pid), {})[k] = v
+    for key, v in json.loads(meta["scalars"]).items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    return int(meta["step"])
+
+
+def train(
+    cfg: TrainConfig,
+    resume: bool = False,
+    max_steps: int | None = None,
+    progress: bool = True,
+    on_step: Callable[[int, GDPoseMVS], None] | None = None,
+) -> GDPoseMVS:
+    """Train a model; write checkpoints, a CSV log and the final weights under ``cfg.out``.
+
+    Files in ``cfg.out``: ``train_config.json``, ``checkpoint.safetensors``
+    (model + config + provenance) with ``optimizer.safetensors`` beside it,
+    ``log.csv`` (step, epoch, lr, loss parts, held-out metrics, seconds) and
+    ``final.safetensors``.
+
+    Args:
+        cfg: the run's configuration.
+        resume: continue from ``cfg.out/checkpoint.safetensors``; the result is
+            identical to an uninterrupted run.
+        max_steps: stop after this global step (to split a run across sessions).
+        progress: show a progress bar (rank 0).
+        on_step: called after every optimiser step with ``(step, model)``.
+
+    Returns:
+        The trained model (unwrapped), in train mode.
+    """
+    device = _device(cfg)
+    dist = _Dist(device)
+    if cfg.batch_size % dist.world:
+        raise ValueError(
+            f"batch_size: expected a multiple of the world size {dist.world}, got {cfg.batch_size}"
+        )
+    out = Path(cfg.out)
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    ckpt, opt_path, log_path = (
+        out / "checkpoint.safetensors",
+        out / "optimizer.safetensors",
+        out / "log.csv",
+    )
+
+    torch.manual_seed(cfg.seed)
+    model_cfg: ModelConfig = cfg.model or preset(cfg.preset)
+    model = load_model(ckpt) if resume else GDPoseMVS(model_cfg)
+    model = model.to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step = _load_optimizer(opt, opt_path) if resume else 0
+    net: nn.Module = model
+    if dist.enabled:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+
+    dataset = _make_dataset(cfg)
+    n_items = len(dataset)  # type: ignore[arg-type]
+    total = cfg.epochs * cfg.steps_per_epoch
+    stop = min(total, max_steps) if max_steps is not None else total
+    heldout: list[Any] = []
+    if dist.main and (cfg.eval_every or cfg.eval_scenes):
+        from gdmvs.data.synthetic import heldout_scenes
+
+        heldout = (
+            heldout_scenes(cfg.eval_scenes, cfg.height, cfg.width, cfg.num_views)
+            if cfg.eval_scenes
+            else []
+        )
+    fields = [
+        "step",
+        "epoch",
+        "lr",
+        "loss",
+        "coarse_0",
+        "fine_last",
+        "confidence",
+        "abs_rel",
+        "delta_1.05",
+        "seconds",
+    ]
+    if dist.main and not (resume and log_path.exists()):
+        with log_path.open("w", newline="") as f:
+            csv.writer(f).writerow(fields)
+
+    bar = tqdm(
+        total=stop, initial=step, disable=not (progress and dist.main), desc="train", unit="step"
+    )
+    t0 = time.time()
+    while step < stop:
+        for group in opt.param_groups:
+            group["lr"] = _lr(cfg, step)
+        batch = _collate(
+            [dataset[i] for i in _batch_indices(cfg, n_items, step, dist.rank, dist.world)]
+        )
+        batch = {k: v.to(device) for k, v in batch.items()}
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            output = net(
+                batch["images"], batch["K"], batch["poses"], iters=cfg.iters, return_all=True
+            )
+        loss, parts = sequence_loss(output, batch["depths"][:, 0], cfg.gamma, cfg.conf_weight)
+        opt.zero_grad(set_to_none=True)
+        torch.autograd.backward(loss)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{parts['loss']:.4f}")
+        if on_step is not None:
+            on_step(step, model)
+        if not dist.main:
+            continue
+        end_epoch = step % cfg.steps_per_epoch == 0
+        metrics: dict[str, float] = {}
+        if heldout and ((cfg.eval_every and step % cfg.eval_every == 0) or step == stop):
+            metrics = evaluate(model, heldout, device, cfg.bf16)
+        with log_path.open("a", newline="") as f:
+            fine_last = parts.get(f"fine_{cfg.iters[1] - 1}", float("nan"))
+            row = [
+                step,
+                (step - 1) // cfg.steps_per_epoch,
+                _lr(cfg, step - 1),
+                parts["loss"],
+                parts.get("coarse_0", float("nan")),
+                fine_last,
+                parts["confidence"],
+                metrics.get("abs_rel", ""),
+                metrics.get("delta_1.05", ""),
+                round(time.time() - t0, 2),
+            ]
+            csv.writer(f).writerow(row)
+        every = cfg.checkpoint_every or cfg.steps_per_epoch
+        if step % every == 0 or end_epoch or step == stop:
+            prov = {
+                "train_config": dataclasses.asdict(cfg),
+                "step": step,
+                "epoch": step / cfg.steps_per_epoch,
+            }
+            save_model(model, ckpt, metadata=prov)
+            _save_optimizer(opt, step, opt_path)
+    bar.close()
+    if dist.main and step == total:
+        save_model(
+            model,
+            out / "final.safetensors",
+            metadata={"train_config": dataclasses.asdict(cfg), "step": step},
+        )
+    if dist.enabled:
+        torch.distributed.barrier()
+    dist.close()
+    return model
