@@ -244,7 +244,7 @@ def prepare_inputs(
         >>> prepare_inputs(ref, [ref[:, :, :1]], K, poses)
         Traceback (most recent call last):
         ...
-        gdmvs.errors.InputError: srcs[0]: expected 3 colour channels (RGB) in layout (H, W, 3), got 1
+        gdmvs.errors.InputError: srcs[0]: expected 3 colour channels in layout (H, W, 3), got 1
     """
     batched = (isinstance(ref, Tensor) and ref.ndim == 4) or (
         isinstance(ref, np.ndarray) and ref.ndim == 4
