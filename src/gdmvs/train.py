@@ -13,7 +13,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from gdmvs.config import ModelConfig, preset
+from gdmvs.io._atomic import atomic_write
 from gdmvs.model import GDPoseMVS, ModelOutput
 from gdmvs.weights import load_model, save_model
 
@@ -299,14 +299,8 @@ def _save_optimizer(opt: torch.optim.Optimizer, step: int, path: Path) -> None:
         "scalars": json.dumps(scalars),
         "step": str(step),
     }
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=meta)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
 
 
 def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> int:
