@@ -21,14 +21,13 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from gdmvs.config import ModelConfig, preset
-from gdmvs.io._atomic import atomic_write
 from gdmvs.model import GDPoseMVS, ModelOutput
-from gdmvs.weights import load_model, save_model
+from gdmvs.weights import load_model, save_model, write_safetensors
 
 __all__ = [
     "TrainConfig",
@@ -299,8 +298,7 @@ def _save_optimizer(opt: torch.optim.Optimizer, step: int, path: Path) -> None:
         "scalars": json.dumps(scalars),
         "step": str(step),
     }
-    with atomic_write(path) as tmp:
-        save_file(tensors, str(tmp), metadata=meta)
+    write_safetensors(tensors, path, meta)
 
 
 def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> int:

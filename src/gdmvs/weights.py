@@ -41,6 +41,7 @@ __all__ = [
     "read_metadata",
     "save_model",
     "save_state",
+    "write_safetensors",
 ]
 
 FORMAT_VERSION = 1
@@ -63,9 +64,15 @@ def bundled_weights_path() -> Path:
     return path
 
 
-def _atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
+def write_safetensors(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
+    """Write a safetensors file atomically, with the usual file permissions.
+
+    ``safetensors`` creates its files with mode ``0o600``; the file is made
+    readable like any other output (``0o644``) before it is moved into place.
+    """
     with atomic_write(path) as tmp:
         save_file(tensors, str(tmp), metadata=metadata)
+        os.chmod(tmp, 0o644)
 
 
 def save_state(
@@ -101,7 +108,7 @@ def save_state(
         "provenance": json.dumps(dict(metadata or {}), sort_keys=True, default=str),
     }
     out = Path(path)
-    _atomic_save(tensors, out, meta)
+    write_safetensors(tensors, out, meta)
     return out
 
 
