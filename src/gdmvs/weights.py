@@ -64,7 +64,9 @@ def bundled_weights_path() -> Path:
     return path
 
 
-def write_safetensors(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
+def write_safetensors(
+    tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]
+) -> None:
     """Write a safetensors file atomically, with the usual file permissions.
 
     ``safetensors`` creates its files with mode ``0o600``; the file is made
