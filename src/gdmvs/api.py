@@ -90,7 +90,7 @@ def _image(x: object, arg: str, view: int | None, batched: bool) -> Tensor:
     channels = t.shape[1]
     if channels != 3:
         raise InputError(
-            arg, f"3 colour channels (RGB) in layout {layout}", f"{channels} channels", view
+            arg, f"3 colour channels in layout {layout}", f"{channels}", view
         )
     if t.dtype == torch.uint8:
         return t.float() / 255.0

@@ -1,0 +1,252 @@
+"""The public API: conversion, results, scale equivariance, and one test per bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import gdmvs
+from gdmvs import DepthPredictor, DepthResult, GDPoseMVS, InputError, InputTypeError, estimate_depth
+from gdmvs.api import prepare_inputs
+from gdmvs.config import ModelConfig, StageConfig
+
+TINY = ModelConfig(
+    coarse=StageConfig(2, 3, 2, 16, 16, 16, 16),
+    fine=StageConfig(1, 2, 1, 8, 16, 8, 8),
+    encoder_dims=(8, 8, 16, 16),
+    attn_dim=16,
+    attn_heads=2,
+    embed_dim=8,
+)
+H, W = 40, 56
+
+
+@pytest.fixture(scope="module")
+def net() -> GDPoseMVS:
+    torch.manual_seed(0)
+    return GDPoseMVS(TINY).eval()
+
+
+def scene(views: int = 3):
+    g = torch.Generator().manual_seed(1)
+    images = torch.rand(views, 3, H, W, generator=g)
+    K = torch.tensor([[50.0, 0, (W - 1) / 2], [0, 50.0, (H - 1) / 2], [0, 0, 1]])
+    poses = torch.eye(4).repeat(views, 1, 1)
+    for v in range(1, views):
+        poses[v, 0, 3] = -0.1 * v
+        poses[v, 1, 3] = 0.03 * v
+    return images, K, poses
+
+
+def test_torch_and_numpy_inputs_agree(net):
+    images, K, poses = scene()
+    res = estimate_depth(images[0], list(images[1:]), K, poses, model=net)
+    assert isinstance(res, DepthResult)
+    assert res.depth.shape == (H, W) and res.confidence.shape == (H, W) and res.scale.shape == ()
+    u8 = (images.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+    res_np = estimate_depth(u8[0], u8[1:], K.numpy(), poses.numpy(), model=net)
+    q = torch.from_numpy(u8).permute(0, 3, 1, 2).float() / 255
+    res_q = estimate_depth(q[0], q[1:], K, poses, model=net)
+    assert torch.allclose(res_np.depth, res_q.depth)
+    assert torch.isfinite(res.depth).all() and (res.depth > 0).all()
+
+
+def test_batched_inputs_and_per_view_K(net):
+    images, K, poses = scene()
+    batch = images[None].repeat(2, 1, 1, 1, 1)
+    Kv = K.expand(3, 3, 3)
+    res = estimate_depth(
+        batch[:, 0],
+        batch[:, 1:],
+        Kv[None].repeat(2, 1, 1, 1),
+        poses[None].repeat(2, 1, 1, 1),
+        model=net,
+    )
+    single = estimate_depth(images[0], images[1:], K, poses, model=net)
+    assert res.depth.shape == (2, H, W) and res.scale.shape == (2,)
+    assert torch.allclose(res.depth[1], single.depth, atol=1e-5)
+
+
+def test_iterations_on_request(net):
+    images, K, poses = scene()
+    res = estimate_depth(images[0], images[1:], K, poses, model=net, return_iterations=True)
+    assert len(res.iterations) == TINY.coarse.iters + TINY.fine.iters
+    assert all(d.shape == (H, W) for d in res.iterations)
+    assert torch.equal(res.iterations[-1], res.depth)
+    assert estimate_depth(images[0], images[1:], K, poses, model=net).iterations == ()
+
+
+@pytest.mark.parametrize("s", [1e-3, 1e3])
+def test_scaling_translations_scales_depth(net, s):
+    images, K, poses = scene()
+    scaled = poses.clone()
+    scaled[:, :3, 3] *= s
+    d1 = estimate_depth(images[0], images[1:], K, poses, model=net).depth
+    d2 = estimate_depth(images[0], images[1:], K, scaled, model=net).depth
+    assert float(((d2 / s - d1).abs() / d1).median()) < 1e-4
+
+
+def test_inputs_are_not_mutated_and_model_mode_restored(net):
+    images, K, poses = scene()
+    copies = [x.clone() for x in (images, K, poses)]
+    net.train()
+    estimate_depth(images[0], images[1:], K, poses, model=net)
+    assert net.training
+    net.eval()
+    for x, c in zip((images, K, poses), copies, strict=True):
+        assert torch.equal(x, c)
+
+
+def test_predictor_loads_once_and_reuses(net, tmp_path):
+    path = gdmvs.save_model(net, tmp_path / "tiny.safetensors")
+    pred = DepthPredictor(weights=path)
+    images, K, poses = scene()
+    a = pred(images[0], images[1:], K, poses)
+    b = estimate_depth(images[0], images[1:], K, poses, weights=path)
+    assert torch.equal(a.depth, b.depth)
+    assert torch.allclose(a.depth, estimate_depth(images[0], images[1:], K, poses, model=net).depth)
+
+
+def test_no_parameter_takes_a_depth_range():
+    import inspect
+
+    for fn in (estimate_depth, DepthPredictor.__call__, DepthPredictor.__init__):
+        names = set(inspect.signature(fn).parameters)
+        assert not names & {"depth_min", "depth_max", "near", "far", "depth_range", "bounds"}
+    assert list(inspect.signature(estimate_depth).parameters)[:4] == ["ref", "srcs", "K", "poses"]
+
+
+def _bad_cases():
+    images, K, poses = scene()
+    ref, srcs = images[0], list(images[1:])
+
+    def with_pose(fn):
+        p = poses.clone()
+        fn(p)
+        return p
+
+    rot = torch.tensor([[1.0, 0, 0], [0, 1, 0], [0, 0, -1]])
+    nan_img = images[2].clone()
+    nan_img[0, 0, 0] = float("nan")
+    Knan = K.expand(3, 3, 3).clone()
+    Knan[1, 0, 2] = float("inf")
+    return {
+        # name: (args, expected exception, substrings the message must contain)
+        "ref rank": ((ref[0], srcs, K, poses), InputError, ["ref", "(3, H, W)"]),
+        "src rank": ((ref, [srcs[0][None, None]], K, poses), InputError, ["srcs[0]", "(3, H, W)"]),
+        "src size": ((ref, [srcs[0], srcs[1][:, :-2]]), InputError, ["srcs[1]", "H=40, W=56"]),
+        "K count": (
+            (ref, srcs, K.expand(2, 3, 3), poses),
+            InputError,
+            ["K", "one matrix per view", "3"],
+        ),
+        "poses count": ((ref, srcs, K, poses[:2]), InputError, ["poses", "one matrix per view"]),
+        "poses not 4x4": ((ref, srcs, K, poses[:, :3]), InputError, ["poses", "(..., 4, 4)"]),
+        "bottom row": (
+            (ref, srcs, K, with_pose(lambda p: p[1, 3].fill_(1.0))),
+            InputError,
+            ["poses[1]", "bottom row"],
+        ),
+        "nan image": ((ref, [srcs[0], nan_img]), InputError, ["srcs[1]", "finite"]),
+        "inf K": ((ref, srcs, Knan, poses), InputError, ["K[1]", "finite"]),
+        "nan pose": (
+            (ref, srcs, K, with_pose(lambda p: p[2, 0, 3].fill_(float("nan")))),
+            InputError,
+            ["poses[2]", "finite"],
+        ),
+        "not orthonormal": (
+            (ref, srcs, K, with_pose(lambda p: p[1, :3, :3].mul_(1.1))),
+            InputError,
+            ["poses[1]", "R R^T = I"],
+        ),
+        "reflection": (
+            (ref, srcs, K, with_pose(lambda p: p[2, :3, :3].copy_(rot))),
+            InputError,
+            ["poses[2]", "det(R) = +1"],
+        ),
+        "singular K": (
+            (
+                ref,
+                srcs,
+                torch.zeros(3, 3) + torch.tensor([[0, 0, 0], [0, 0, 0], [0, 0, 1.0]]),
+                poses,
+            ),
+            InputError,
+            ["K[0]", "invertible"],
+        ),
+        "K last row": (
+            (ref, srcs, K + torch.tensor([[0, 0, 0], [0, 0, 0], [0.1, 0, 0]]), poses),
+            InputError,
+            ["K[0]", "last row"],
+        ),
+        "zero baseline": (
+            (ref, srcs, K, with_pose(lambda p: p[2].copy_(torch.eye(4)))),
+            InputError,
+            ["poses[2]", "zero baseline"],
+        ),
+        "no sources": ((ref, [], K, poses[:1]), InputError, ["srcs", "at least one source"]),
+        "1 channel": ((ref[:1], srcs, K, poses), InputError, ["ref", "3 colour channels", "got 1"]),
+        "4 channels": (
+            (ref, [torch.cat([srcs[0], srcs[0][:1]]), srcs[1]], K, poses),
+            InputError,
+            ["srcs[0]", "got 4"],
+        ),
+        "numpy 4 channels": (
+            (np.zeros((H, W, 4), np.uint8), srcs, K, poses),
+            InputError,
+            ["ref", "(H, W, 3)", "got 4"],
+        ),
+        "path": (("ref.png", srcs, K, poses), InputTypeError, ["ref", "not a path"]),
+        "Path src": (
+            (ref, [Path("a.png"), srcs[1]], K, poses),
+            InputTypeError,
+            ["srcs[0]", "not a path"],
+        ),
+        "list K": (
+            (ref, srcs, [[1, 0, 0]], poses),
+            InputTypeError,
+            ["K", "torch.Tensor or numpy.ndarray"],
+        ),
+        "too small": (
+            (ref[:, :20], [s[:, :20] for s in srcs], K, poses),
+            InputError,
+            ["ref", "at least 32x32"],
+        ),
+        "values 0..255 as float": ((ref * 255, srcs, K, poses), InputError, ["ref", "[0, 1]"]),
+    }
+
+
+CASES = _bad_cases()
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_bad_input_raises_a_clear_error(name):
+    args, exc, parts = CASES[name]
+    _, K, poses = scene()
+    full = list(args) + [K, poses][len(args) - 2 :]
+    with pytest.raises(exc) as info:
+        prepare_inputs(*full)
+    msg = str(info.value)
+    for part in parts:
+        assert part in msg, (name, msg)
+
+
+def test_errors_are_value_and_type_errors():
+    assert issubclass(InputError, ValueError) and issubclass(InputTypeError, TypeError)
+
+
+def test_weights_and_model_together_is_an_error(net, tmp_path):
+    with pytest.raises(InputError, match="not both"):
+        DepthPredictor(weights=tmp_path / "x.safetensors", model=net)
+    with pytest.raises(InputTypeError, match="model"):
+        DepthPredictor(model=torch.nn.Linear(2, 2))  # type: ignore[arg-type]
+
+
+def test_cuda_when_unavailable_is_a_clear_error(net):
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA; the error path is for machines without")
+    with pytest.raises(InputError, match="device"):
+        DepthPredictor(model=net, device="cuda")
