@@ -1,0 +1,194 @@
+"""Training: the loss, overfitting one scene, exact resume, and DDP equivalence."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from gdmvs.config import ModelConfig, StageConfig
+from gdmvs.data.synthetic import render_scene
+from gdmvs.model import GDPoseMVS, ModelOutput
+from gdmvs.train import TrainConfig, normalized_inverse_depth, sequence_loss, train
+from gdmvs.weights import load_model
+
+TINY = ModelConfig(
+    coarse=StageConfig(3, 3, 2, 16, 16, 16, 16),
+    fine=StageConfig(2, 2, 1, 8, 16, 8, 8),
+    encoder_dims=(8, 8, 16, 16),
+    attn_dim=16,
+    attn_heads=2,
+    embed_dim=8,
+)
+
+
+def base_cfg(out: Path, **kw) -> TrainConfig:
+    cfg = TrainConfig(
+        out=str(out),
+        model=TINY,
+        epochs=2,
+        steps_per_epoch=2,
+        batch_size=2,
+        num_views=3,
+        height=32,
+        width=48,
+        eval_scenes=0,
+        iters=(3, 2),
+        lr=1e-3,
+        lr_halve_every=1,
+    )
+    return replace(cfg, **kw)
+
+
+def fake_output(depth: torch.Tensor) -> ModelOutput:
+    return ModelOutput(
+        depth=depth,
+        confidence=torch.ones_like(depth),
+        confidence_logits=torch.full_like(depth, 20.0),
+        coarse_depths=[depth[:, 2::4, 2::4]],
+        fine_depths=[depth, depth],
+        init_depth=depth,
+        scale=torch.ones(1),
+    )
+
+
+def test_normalised_inverse_depth_uses_the_ground_truth_range():
+    gt = torch.tensor([[[1.0, 2.0], [4.0, 0.0]]])
+    _, gn = normalized_inverse_depth(gt.clamp_min(1), gt, gt > 0)
+    assert torch.allclose(gn[0, 0], torch.tensor([1.0, 1 / 3]))
+    assert float(gn[0, 1, 0]) == 0.0
+
+
+def test_sequence_loss_is_zero_for_the_truth_and_weights_iterations():
+    gt = torch.rand(2, 16, 16) + 1
+    loss, parts = sequence_loss(fake_output(gt), gt)
+    assert parts["fine_0"] == 0 and parts["coarse_0"] == 0 and float(loss) < 1e-6
+    worse = fake_output(gt)
+    worse.fine_depths = [gt, gt * 2]
+    _, p2 = sequence_loss(worse, gt, gamma=0.5)
+    assert p2["fine_1"] > 0 and abs(p2["loss"] - 0.5 * p2["fine_1"] - 0.1 * p2["confidence"]) < 1e-6
+
+
+@pytest.mark.slow
+def test_overfits_a_single_tiny_scene():
+    torch.manual_seed(0)
+    s = render_scene(5, 64, 80, 3)
+    net = GDPoseMVS(TINY).train()
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(200):
+        out = net(s.images[None], s.K[None], s.poses[None])
+        loss, _ = sequence_loss(out, s.depths[None, 0])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert sum(losses[-20:]) / 20 < losses[0] / 5, (losses[0], losses[-20:])
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+    full = train(base_cfg(tmp_path / "a"), progress=False)
+    train(base_cfg(tmp_path / "b"), max_steps=1, progress=False)
+    assert not (tmp_path / "b" / "final.safetensors").exists()
+    train(base_cfg(tmp_path / "b"), resume=True, progress=False)
+    resumed = load_model(tmp_path / "b" / "final.safetensors")
+    for (k, v), (_, w) in zip(full.state_dict().items(), resumed.state_dict().items(), strict=True):
+        assert torch.equal(v, w), k
+    rows = (tmp_path / "b" / "log.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4 and rows[-1].startswith("4,")
+    for name in ("checkpoint.safetensors", "optimizer.safetensors", "train_config.json"):
+        assert (tmp_path / "b" / name).exists()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _grad_worker(rank: int, world: int, port: int, out: str, result: str) -> None:
+    os.environ.update(
+        RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port)
+    )
+    torch.set_num_threads(1)
+    grads: dict[str, torch.Tensor] = {}
+
+    def keep(step: int, model: GDPoseMVS) -> None:
+        grads.update({n: p.grad.detach().clone() for n, p in model.named_parameters()})
+
+    train(
+        base_cfg(Path(out), batch_size=4, grad_clip=1e9), max_steps=1, progress=False, on_step=keep
+    )
+    if rank == 0:
+        torch.save(grads, result)
+
+
+def test_ddp_on_two_cpu_processes_equals_one_process_on_the_whole_batch(tmp_path):
+    mp.spawn(
+        _grad_worker,
+        args=(2, _free_port(), str(tmp_path / "ddp"), str(tmp_path / "ddp.pt")),
+        nprocs=2,
+    )
+    os.environ.pop("RANK", None)
+    single: dict[str, torch.Tensor] = {}
+    train(
+        base_cfg(tmp_path / "one", batch_size=4, grad_clip=1e9),
+        max_steps=1,
+        progress=False,
+        on_step=lambda s, m: single.update(
+            {n: p.grad.detach().clone() for n, p in m.named_parameters()}
+        ),
+    )
+    ddp = torch.load(tmp_path / "ddp.pt", weights_only=True)
+    assert ddp.keys() == single.keys()
+    for name, g in single.items():
+        assert torch.allclose(ddp[name], g, rtol=1e-4, atol=1e-6), name
+
+
+@pytest.mark.slow
+def test_torchrun_launches_the_cli(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    src = Path(__file__).resolve().parents[1] / "src"
+    env["PYTHONPATH"] = f"{src}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc-per-node",
+        "2",
+        "--master-port",
+        str(_free_port()),
+        "-m",
+        "gdmvs",
+        "train",
+        "--preset",
+        "small",
+        "--out",
+        str(tmp_path / "run"),
+        "--epochs",
+        "1",
+        "--steps-per-epoch",
+        "1",
+        "--batch-size",
+        "2",
+        "--views",
+        "3",
+        "--height",
+        "32",
+        "--width",
+        "48",
+        "--eval-scenes",
+        "0",
+        "--no-progress",
+    ]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert load_model(tmp_path / "run" / "final.safetensors") is not None
