@@ -1,0 +1,75 @@
+"""Depth quality on the fixed held-out set of procedural scenes; prints one JSON line.
+
+    python benchmarks/eval_heldout.py                                   # bundled weights
+    python benchmarks/eval_heldout.py runs/a/final.safetensors untrained:small
+
+Each argument is a weights file or ``untrained:PRESET`` (random init, seed 0).
+The set: ``heldout_scenes(50, 256, 320, 5)`` (seeds from 1,000,000, never used
+for training). Metrics over all reference pixels of all scenes: AbsRel and
+the fraction with max(d/gt, gt/d) < 1.05 (and < 1.25).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import torch
+
+from gdmvs.config import preset
+from gdmvs.data.synthetic import heldout_scenes
+from gdmvs.model import GDPoseMVS
+from gdmvs.weights import bundled_weights_path, load_model
+
+
+def model_for(spec: str) -> GDPoseMVS:
+    if spec.startswith("untrained:"):
+        torch.manual_seed(0)
+        return GDPoseMVS(preset(spec.split(":", 1)[1])).eval()
+    return load_model(spec)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("models", nargs="*", help="weights files or untrained:PRESET")
+    p.add_argument("--scenes", type=int, default=50)
+    p.add_argument("--size", type=int, nargs=2, default=[256, 320])
+    p.add_argument("--views", type=int, default=5)
+    args = p.parse_args()
+    specs = args.models or [str(bundled_weights_path())]
+    scenes = heldout_scenes(args.scenes, args.size[0], args.size[1], args.views)
+    out: dict[str, object] = {
+        "benchmark": "heldout",
+        "scenes": args.scenes,
+        "size": args.size,
+        "views": args.views,
+    }
+    rows = {}
+    for spec in specs:
+        net = model_for(spec)
+        abs_rel = d105 = d125 = 0.0
+        n = 0
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            for s in scenes:
+                depth = net(s.images[None], s.K[None], s.poses[None]).depth[0]
+                ratio = depth / s.depths[0]
+                worst = torch.maximum(ratio, 1 / ratio)
+                abs_rel += float((ratio - 1).abs().sum())
+                d105 += float((worst < 1.05).sum())
+                d125 += float((worst < 1.25).sum())
+                n += ratio.numel()
+        rows[spec] = {
+            "abs_rel": round(abs_rel / n, 4),
+            "delta_1.05": round(d105 / n, 4),
+            "delta_1.25": round(d125 / n, 4),
+            "seconds_per_scene": round((time.perf_counter() - t0) / len(scenes), 3),
+            "params": sum(q.numel() for q in net.parameters()),
+        }
+    out["models"] = rows
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
