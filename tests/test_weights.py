@@ -83,6 +83,21 @@ def test_newer_format_version_is_refused(net, tmp_path):
         load_model(path)
 
 
+def test_a_header_length_starting_with_byte_0x80_is_not_taken_for_a_pickle(net, tmp_path):
+    for pad in range(256):
+        path = save_model(net, tmp_path / "m.safetensors", metadata={"pad": "x" * pad})
+        if path.read_bytes()[:1] == b"\x80":
+            break
+    assert path.read_bytes()[:1] == b"\x80"
+    assert same(load_model(path), net)
+    bare = tmp_path / "bare.pkl"
+    import pickle
+
+    bare.write_bytes(pickle.dumps({"w": [1.0, 2.0]}, protocol=4))
+    with pytest.raises(WeightsError, match="gdmvs convert"):
+        load_model(bare)
+
+
 def test_pickled_checkpoint_is_refused_with_a_pointer_to_convert(net, tmp_path):
     path = tmp_path / "model.pth"
     torch.save(net.state_dict(), path)

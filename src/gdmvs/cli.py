@@ -67,6 +67,155 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- depth, fuse, eval: scenes in, point clouds out ---------------------------------
+
+
+def _scene_errors(exc: BaseException) -> Exception:
+    """A file-system or missing-extra error as a GdmvsError, so main() prints it."""
+    from gdmvs.errors import GdmvsError
+
+    if isinstance(exc, OSError) and exc.filename is not None:
+        return GdmvsError(f"{exc.filename}: {exc.strerror}")
+    return GdmvsError(str(exc))
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected i/n such as 0/4, got {text!r}") from None
+    if n < 1 or not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"expected i/n with 0 <= i < n, got {text!r}")
+    return i, n
+
+
+def _cmd_depth(args: argparse.Namespace) -> int:
+    from gdmvs.scene_depth import estimate_scene_depths
+
+    try:
+        written = estimate_scene_depths(
+            args.scene,
+            args.out,
+            format=args.format,
+            num_src=args.num_src,
+            max_size=args.max_size,
+            weights=args.weights,
+            device=args.device,
+            shard=args.shard,
+            progress=not args.no_progress,
+            iters=None if args.iters is None else (args.iters[0], args.iters[1]),
+        )
+    except (OSError, ImportError) as e:
+        raise _scene_errors(e) from e
+    print(f"wrote {len(written)} depth maps to {Path(args.out) / 'depth'}")
+    return 0
+
+
+def _cmd_fuse(args: argparse.Namespace) -> int:
+    from gdmvs.scene_depth import fuse_scene
+
+    try:
+        cloud = fuse_scene(
+            args.scene,
+            args.depths,
+            args.out,
+            format=args.format,
+            num_src=args.num_src,
+            min_consistent=args.min_consistent,
+            max_reproj_px=args.max_reproj_px,
+            max_rel_depth=args.max_rel_depth,
+            min_confidence=args.min_confidence,
+            normals=args.normals,
+            progress=not args.no_progress,
+        )
+    except (OSError, ImportError) as e:
+        raise _scene_errors(e) from e
+    print(f"wrote {len(cloud)} points to {args.out}")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    try:
+        if args.cloud is not None:
+            from gdmvs.io import read_ply
+            from gdmvs.metrics import pointcloud_metrics
+
+            m = pointcloud_metrics(
+                read_ply(args.cloud)["xyz"],
+                read_ply(args.gt)["xyz"],
+                downsample=args.downsample or None,
+                max_dist=args.max_dist,
+                threshold=args.threshold,
+            )
+            for k, v in m.items():
+                print(f"{k:<13} {v:.6g}")
+            return 0
+        import numpy as np
+
+        from gdmvs.metrics import DEPTH_METRIC_KEYS
+        from gdmvs.scene_depth import evaluate_depth_maps
+
+        rows = evaluate_depth_maps(args.depth, args.gt)
+    except (OSError, ImportError) as e:
+        raise _scene_errors(e) from e
+    width = max(len("mean"), *(len(k) for k in rows))
+    print(f"{'view':<{width}}" + "".join(f" {k:>12}" for k in DEPTH_METRIC_KEYS))
+    mean = {k: float(np.mean([r[k] for r in rows.values()])) for k in DEPTH_METRIC_KEYS}
+    for key, r in [*rows.items(), ("mean", mean)]:
+        print(f"{key:<{width}}" + "".join(f" {r[k]:>12.6g}" for k in DEPTH_METRIC_KEYS))
+    print(f"{len(rows)} depth maps scored")
+    return 0
+
+
+def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """The depth, fuse and eval subcommands."""
+    s = sub.add_parser("depth", help="estimate depth for every view of an MVSNet or COLMAP scene")
+    s.add_argument("scene", help="MVSNet folder (cams/, pair.txt) or COLMAP workspace")
+    s.add_argument("--out", required=True, help="output folder (depth/, confidence/, preview/)")
+    s.add_argument("--format", choices=["mvsnet", "colmap"], help="default: detected")
+    s.add_argument("--num-src", type=int, default=4, help="source views per reference")
+    s.add_argument("--max-size", type=int, help="downscale so the longer side is at most N px")
+    s.add_argument("--weights", help="a .safetensors file (default: the bundled weights)")
+    s.add_argument("--device", help="cpu, cuda, cuda:1 ... (default: cuda when available)")
+    s.add_argument(
+        "--shard", type=_parse_shard, metavar="I/N", help="process views v %% N == I only"
+    )
+    s.add_argument("--iters", type=int, nargs=2, metavar=("COARSE", "FINE"))
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=_cmd_depth)
+
+    s = sub.add_parser("fuse", help="fuse a scene's depth maps into a PLY point cloud")
+    s.add_argument("scene", help="the scene folder the depth maps belong to")
+    s.add_argument("depths", help="output folder of 'gdmvs depth', or a folder of <view>.pfm")
+    s.add_argument("--out", required=True, help="output .ply")
+    s.add_argument("--format", choices=["mvsnet", "colmap"], help="default: detected")
+    s.add_argument("--num-src", type=int, default=10, help="sources checked per view")
+    s.add_argument("--min-consistent", type=int, default=3)
+    s.add_argument("--max-reproj-px", type=float, default=1.0)
+    s.add_argument("--max-rel-depth", type=float, default=0.01)
+    s.add_argument("--min-confidence", type=float, help="keep confidence above this")
+    s.add_argument("--normals", action="store_true", help="estimate and write normals")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=_cmd_fuse)
+
+    s = sub.add_parser("eval", help="score depth maps or a point cloud against ground truth")
+    what = s.add_mutually_exclusive_group(required=True)
+    what.add_argument("--depth", help="folder of predicted .pfm depth maps (matched by name)")
+    what.add_argument("--cloud", help="predicted .ply point cloud")
+    s.add_argument("--gt", required=True, help="ground-truth folder of .pfm, or a .ply")
+    s.add_argument(
+        "--downsample",
+        type=float,
+        default=0.0,
+        help="thin the cloud to this voxel size first, scene units (DTU: 0.2; default: 0, none)",
+    )
+    s.add_argument(
+        "--max-dist", type=float, default=20.0, help="cap on distances, scene units (DTU: 20)"
+    )
+    s.add_argument("--threshold", type=float, help="also report precision/recall/F-score")
+    s.set_defaults(func=_cmd_eval)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``gdmvs`` command."""
     from gdmvs._version import __version__
@@ -115,6 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_cmd_train)
+
+    _add_scene_commands(sub)
     return p
 
 

@@ -158,16 +158,20 @@ def _check_file(path: Path) -> None:
         raise WeightsError(f"{path}: no such file")
     size = path.stat().st_size
     with path.open("rb") as f:
-        head = f.read(8)
-    if head[:2] == b"PK" or head[:1] == b"\x80":
-        raise WeightsError(
-            f"{path}: this is a pickled PyTorch checkpoint, not safetensors; gdmvs never unpickles "
-            f"weights. Convert it once with `gdmvs convert {path} OUT.safetensors`"
-        )
-    if len(head) < 8:
+        head = f.read(9)
+    pickled = WeightsError(
+        f"{path}: this is a pickled PyTorch checkpoint, not safetensors; gdmvs never unpickles "
+        f"weights. Convert it once with `gdmvs convert {path} OUT.safetensors`"
+    )
+    if head[:2] == b"PK":  # torch.save's zip container
+        raise pickled
+    if len(head) < 9:
         raise WeightsError(f"{path}: not a safetensors file (only {size} bytes)")
-    (n,) = struct.unpack("<Q", head)
-    if n > size - 8:
+    # safetensors: an 8-byte little-endian header length, then a JSON header.
+    (n,) = struct.unpack("<Q", head[:8])
+    if n > size - 8 or head[8:9] != b"{":
+        if head[:1] == b"\x80":  # a bare pickle (protocol >= 2)
+            raise pickled
         raise WeightsError(
             f"{path}: truncated or not safetensors (header says {n} bytes, file has {size - 8})"
         )

@@ -67,7 +67,7 @@ def load_image(path: str | os.PathLike[str]) -> npt.NDArray[np.uint8]:
         # pillow raises UnidentifiedImageError (an OSError) for unknown formats and
         # OSError / SyntaxError / ValueError for truncated or corrupt data.
         raise SceneFormatError(path, f"does not decode as an image ({exc})") from None
-    return np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8))
+    return np.array(rgb, dtype=np.uint8)  # a writable copy, not pillow's read-only buffer
 
 
 def save_image(path: str | os.PathLike[str], image: npt.ArrayLike) -> None:
@@ -243,7 +243,7 @@ def _pil_resize(a: np.ndarray, size: tuple[int, int], resample: str) -> np.ndarr
         raise InputError("resample", f"one of nearest, {', '.join(filters)}", repr(resample))
     out_h, out_w = size
     if a.dtype == np.uint8 and (a.ndim == 2 or a.shape[2] in (3, 4)):
-        return np.asarray(pil.fromarray(a).resize((out_w, out_h), filters[resample]))
+        return np.array(pil.fromarray(a).resize((out_w, out_h), filters[resample]))
     # Other dtypes and channel counts: filter each channel as a float32 image.
     chans = a[..., None] if a.ndim == 2 else a
     out = np.stack(

@@ -81,10 +81,10 @@ def write_ply(
         fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
     if cols is not None:
         if cols.dtype.kind == "f":
-            if cols.min() < 0.0 or cols.max() > 1.0:
+            if (cols < 0.0).any() or (cols > 1.0).any():
                 raise InputError("rgb", "uint8, or float in [0, 1]", "floats outside [0, 1]")
             cols = np.round(cols * 255.0)
-        elif cols.min() < 0 or cols.max() > 255:
+        elif (cols < 0).any() or (cols > 255).any():
             raise InputError("rgb", "values in [0, 255]", f"[{cols.min()}, {cols.max()}]")
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     data = np.empty(n, dtype=fields)

@@ -1,0 +1,619 @@
+"""Scenes in, point clouds out: depth for every view of a scene folder, then fusion.
+
+:func:`estimate_scene_depths` runs the network on every view of an MVSNet or
+COLMAP scene (see :func:`gdmvs.io.load_scene`) and writes, per view::
+
+    OUT/depth/<key>.pfm        metric depth, at the image's own resolution
+    OUT/confidence/<key>.pfm   confidence in [0, 1], same size
+    OUT/preview/<key>.png      inverse depth, colour-mapped (turbo)
+
+where ``<key>`` is the image name without its extension (``00000003`` for
+``images/00000003.jpg``; a name in a sub-folder keeps it: ``cam1/img7``).
+Only one reference view and its sources are in memory at a time, so scenes of
+any length fit. Every file is written to a temporary name and renamed when
+complete, preview first and depth last, so a view whose depth *and*
+confidence files exist is complete: a rerun skips it, and an interrupted run
+resumes with nothing lost or half-written.
+
+:func:`fuse_scene` reads those depth maps back, one reference and its sources
+at a time, filters them by geometric consistency and writes one coloured PLY
+cloud (:func:`gdmvs.fusion.fuse_depth_maps`). :func:`evaluate_depth_maps`
+scores a folder of depth maps against a ground-truth folder.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path, PurePosixPath
+
+import numpy as np
+import numpy.typing as npt
+import torch
+import torch.nn.functional as F
+from tqdm.auto import tqdm
+
+from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor
+from gdmvs.errors import InputError, InputTypeError
+from gdmvs.fusion import FusedCloud, fuse_depth_maps
+from gdmvs.io import (
+    Scene,
+    SceneFormatError,
+    load_image,
+    load_scene,
+    read_pfm,
+    resize_with_intrinsics,
+    save_image,
+    write_pfm,
+    write_ply,
+)
+from gdmvs.io._common import require
+from gdmvs.io.pfm import _HEADER as _PFM_HEADER
+from gdmvs.io.scene import SceneFormat
+from gdmvs.metrics import depth_metrics
+from gdmvs.model import GDPoseMVS
+
+__all__ = [
+    "estimate_scene_depths",
+    "evaluate_depth_maps",
+    "fuse_scene",
+    "shard_views",
+    "view_key",
+]
+
+DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR = "depth", "confidence", "preview"
+"""Sub-folders of an output folder of :func:`estimate_scene_depths`."""
+
+
+# --------------------------------------------------------------------------- #
+# naming and sharding
+# --------------------------------------------------------------------------- #
+
+
+def view_key(name: str) -> str:
+    """The output name of a view: its image name without the extension.
+
+    Args:
+        name: the image name, relative to the scene's image folder.
+
+    Returns:
+        A relative POSIX path without suffix.
+
+    Raises:
+        InputError: on an absolute name or one that leaves the folder (``..``).
+
+    Example:
+        >>> view_key("00000003.jpg"), view_key("cam1/img7.png")
+        ('00000003', 'cam1/img7')
+    """
+    p = PurePosixPath(name.replace("\\", "/"))
+    if p.is_absolute() or ".." in p.parts or not p.name:
+        raise InputError("name", "an image name relative to the image folder", repr(name))
+    return p.with_suffix("").as_posix()
+
+
+def _scene_keys(scene: Scene) -> list[str]:
+    keys = [view_key(n) for n in scene.names]
+    seen: dict[str, int] = {}
+    for i, k in enumerate(keys):
+        if k in seen:
+            raise SceneFormatError(
+                scene.image_paths[i],
+                f"has the same name without extension as {scene.image_paths[seen[k]]}; "
+                "their depth maps would overwrite each other",
+            )
+        seen[k] = i
+    return keys
+
+
+def _world_rank() -> tuple[int, int]:
+    """``(rank, world)`` from torch.distributed if initialised, else torchrun's env."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    try:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        rank = int(os.environ.get("RANK", "0"))
+    except ValueError:
+        return 0, 1
+    if world < 1 or not 0 <= rank < world:
+        return 0, 1
+    return rank, world
+
+
+def shard_views(num_views: int, shard: tuple[int, int] | None = None) -> list[int]:
+    """The views one worker handles: ``v % n == i``.
+
+    Args:
+        num_views: the scene's view count ``V``.
+        shard: ``(i, n)``: this worker's index and the worker count; ``None``
+            takes them from ``torch.distributed`` when it is initialised, else
+            from torchrun's ``RANK`` / ``WORLD_SIZE`` environment, else ``(0, 1)``.
+
+    Returns:
+        The view indices, ascending.
+
+    Raises:
+        InputError: on a bad ``shard``.
+
+    Example:
+        >>> shard_views(5, (1, 2))
+        [1, 3]
+    """
+    if shard is None:
+        rank, world = _world_rank()
+    else:
+        try:
+            rank, world = shard
+        except (TypeError, ValueError):
+            raise InputTypeError("shard", "a pair (i, n) of ints", shard) from None
+        ok = all(isinstance(x, int | np.integer) and not isinstance(x, bool) for x in shard)
+        if not ok or world < 1 or not 0 <= rank < world:
+            raise InputError("shard", "(i, n) with n >= 1 and 0 <= i < n", repr(shard))
+    return [v for v in range(num_views) if v % world == rank]
+
+
+# --------------------------------------------------------------------------- #
+# depth for every view
+# --------------------------------------------------------------------------- #
+
+
+def _default_device() -> str:
+    if torch.cuda.is_available():
+        # Under torchrun each process takes its own GPU.
+        return f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    return "cpu"
+
+
+def _work_size(h: int, w: int, max_size: int | None) -> tuple[int, int]:
+    if max_size is None or max(h, w) <= max_size:
+        return h, w
+    s = max_size / max(h, w)
+    return max(round(h * s), MIN_IMAGE_SIZE), max(round(w * s), MIN_IMAGE_SIZE)
+
+
+def _preview(depth: npt.NDArray[np.float32]) -> npt.NDArray[np.uint8]:
+    """Colour-map inverse depth (near is red, far is blue; invalid is black)."""
+    valid = np.isfinite(depth) & (depth > 0)
+    inv = np.zeros(depth.shape, np.float64)
+    inv[valid] = 1.0 / depth[valid]
+    t = np.zeros(depth.shape, np.float64)
+    if valid.any():
+        # Percentiles, not min/max: a few stray pixels must not flatten the map.
+        lo, hi = np.percentile(inv[valid], [2.0, 98.0])
+        t = np.clip((inv - lo) / max(hi - lo, 1e-12 * max(abs(hi), 1e-300)), 0.0, 1.0)
+    try:
+        import matplotlib
+    except ImportError:  # the preview is a convenience: grey without matplotlib
+        rgb = np.repeat(t[..., None], 3, axis=2)
+    else:
+        rgb = matplotlib.colormaps["turbo"](t)[..., :3]
+    out = np.round(rgb * 255.0).astype(np.uint8)
+    out[~valid] = 0
+    return out
+
+
+def _to_size(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Resize ``(H, W)`` bilinearly (pixel-centre convention) to ``size``."""
+    if tuple(x.shape) == size:
+        return x
+    return F.interpolate(x[None, None], size=size, mode="bilinear", align_corners=False)[0, 0]
+
+
+def _predict_view(
+    predictor: DepthPredictor,
+    scene: Scene,
+    ref: int,
+    max_size: int | None,
+    iters: tuple[int, int] | None,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Depth and confidence ``(H, W)`` of one reference view at its image's resolution."""
+    views = [ref, *scene.sources[ref]]
+    ref_image = load_image(scene.image_paths[ref])
+    h0, w0 = ref_image.shape[:2]
+    size = _work_size(h0, w0, max_size)
+    images, Ks = [], []
+    for v in views:
+        img = ref_image if v == ref else load_image(scene.image_paths[v])
+        # Sources of another size (COLMAP scenes mix cameras) are resized to the
+        # reference's working size; K follows exactly.
+        if img.shape[:2] != size:
+            img, K = resize_with_intrinsics(img, scene.K[v], size, "bilinear")
+        else:
+            K = np.array(scene.K[v])
+        if not img.flags.writeable:  # pillow's buffer: torch warns on read-only arrays
+            img = img.copy()
+        images.append(img)
+        Ks.append(K)
+    del ref_image
+    try:
+        res = predictor(images[0], images[1:], np.stack(Ks), scene.poses[views], iters=iters)
+    except InputError as exc:
+        # Cameras or images of this view break the conventions: name the view.
+        raise SceneFormatError(scene.image_paths[ref], f"cannot estimate its depth: {exc}") from exc
+    del images
+    depth = res.depth.detach().to("cpu", torch.float32)
+    conf = res.confidence.detach().to("cpu", torch.float32)
+    if depth.shape != (h0, w0):
+        # Interpolate inverse depth: it is what the network regresses, and it
+        # keeps depth discontinuities from producing far-away mixtures.
+        depth = 1.0 / _to_size(1.0 / depth, (h0, w0))
+        conf = _to_size(conf, (h0, w0)).clamp(0.0, 1.0)
+    return depth.numpy(), conf.numpy()
+
+
+def _paths(out: Path, key: str) -> tuple[Path, Path, Path]:
+    return (
+        out / DEPTH_DIR / f"{key}.pfm",
+        out / CONFIDENCE_DIR / f"{key}.pfm",
+        out / PREVIEW_DIR / f"{key}.png",
+    )
+
+
+def estimate_scene_depths(
+    scene_dir: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    *,
+    format: SceneFormat | None = None,
+    num_src: int = 4,
+    max_size: int | None = None,
+    weights: str | os.PathLike[str] | None = None,
+    model: GDPoseMVS | None = None,
+    device: str | torch.device | None = None,
+    shard: tuple[int, int] | None = None,
+    progress: bool = True,
+    iters: tuple[int, int] | None = None,
+) -> list[str]:
+    """Estimate the depth of every view of a scene folder and write it to ``out_dir``.
+
+    For each reference view (of this worker's share, see :func:`shard_views`)
+    only the reference and its ``num_src`` best sources are loaded; with
+    ``max_size`` they are downscaled so that the longer side is at most
+    ``max_size`` pixels (intrinsics adjusted exactly), and the depth (in
+    inverse depth) and confidence are upsampled back. Outputs, all at the
+    reference image's resolution ``(H, W)`` and written atomically:
+    ``out_dir/depth/<key>.pfm`` (float32 metric depth), ``out_dir/confidence/
+    <key>.pfm`` (float32 in [0, 1]) and ``out_dir/preview/<key>.png`` (RGB
+    uint8), with ``<key>`` from :func:`view_key`. Views whose depth and
+    confidence files exist are skipped, so an interrupted run resumes. Views
+    without any source are skipped with a warning.
+
+    Args:
+        scene_dir: an MVSNet scene folder or a COLMAP workspace (``images/``
+            beside ``sparse/``), see :func:`gdmvs.io.load_scene`.
+        out_dir: the output folder (created when missing).
+        format: ``"mvsnet"`` or ``"colmap"``; ``None`` detects it.
+        num_src: the most sources per reference view.
+        max_size: the longest image side the network sees, ``>= 32``; ``None``
+            keeps the input resolution.
+        weights: a gdmvs ``.safetensors`` file; ``None`` uses the bundled weights.
+        model: a :class:`~gdmvs.GDPoseMVS` to use instead of ``weights``.
+        device: where the network runs; default ``model``'s device if given,
+            else CUDA when available (the ``LOCAL_RANK`` GPU under torchrun),
+            else CPU.
+        shard: ``(i, n)``: process views ``v % n == i`` only; ``None`` takes
+            them from torch.distributed / torchrun's environment, else all views.
+        progress: show a tqdm bar over this worker's views.
+        iters: ``(coarse, fine)`` iterations; default the model's.
+
+    Returns:
+        The image names of the views written by this call (skipped views not
+        included), in view order.
+
+    Raises:
+        FileNotFoundError: when ``scene_dir`` does not exist.
+        SceneFormatError: naming the file, on a malformed scene, an image that
+            does not decode, or cameras that break the conventions.
+        InputError: on a bad argument.
+        WeightsError: when the weights cannot be used.
+
+    Example:
+        >>> import tempfile
+        >>> from gdmvs.config import preset
+        >>> from gdmvs.data.synthetic import render_scene
+        >>> from gdmvs.io import write_mvsnet_scene
+        >>> s = render_scene(0, 32, 40, num_views=3)
+        >>> root = Path(tempfile.mkdtemp())
+        >>> images = s.images.permute(0, 2, 3, 1).numpy()
+        >>> write_mvsnet_scene(root / "scene", images, s.K.numpy(), s.poses.numpy())
+        >>> net = GDPoseMVS(preset("small"))
+        >>> estimate_scene_depths(root / "scene", root / "out", model=net, device="cpu",
+        ...                       iters=(1, 1), progress=False)
+        ['00000000.png', '00000001.png', '00000002.png']
+        >>> read_pfm(root / "out" / "depth" / "00000002.pfm").shape
+        (32, 40)
+        >>> estimate_scene_depths(root / "scene", root / "out", model=net, progress=False)
+        []
+    """
+    if max_size is not None and (
+        isinstance(max_size, bool)
+        or not isinstance(max_size, int | np.integer)
+        or max_size < MIN_IMAGE_SIZE
+    ):
+        raise InputError("max_size", f"an int >= {MIN_IMAGE_SIZE} or None", repr(max_size))
+    if iters is not None:
+        try:
+            ok = len(iters) == 2 and all(int(i) == i and i >= 0 for i in iters)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise InputError("iters", "(coarse, fine) iteration counts, each >= 0", repr(iters))
+        iters = (int(iters[0]), int(iters[1]))
+    scene = load_scene(scene_dir, format=format, num_src=num_src)
+    keys = _scene_keys(scene)
+    out = Path(out_dir)
+    mine = shard_views(len(scene), shard)
+    rank, world = shard if shard is not None else _world_rank()
+
+    todo = []
+    for v in mine:
+        depth_path, conf_path, preview_path = _paths(out, keys[v])
+        if depth_path.is_file() and conf_path.is_file():
+            if not preview_path.is_file():  # deleted by hand: cheap to redo
+                save_image(preview_path, _preview(read_pfm(depth_path)))
+            continue
+        if not scene.sources[v]:
+            warnings.warn(
+                f"{scene.image_paths[v]}: no source view, so no depth; skipped",
+                stacklevel=2,
+            )
+            continue
+        todo.append(v)
+    written: list[str] = []
+    if not todo:
+        return written
+
+    if device is None and model is None:
+        device = _default_device()
+    predictor = DepthPredictor(weights=weights, model=model, device=device)
+    desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
+    for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
+        depth, conf = _predict_view(predictor, scene, v, max_size, iters)
+        depth_path, conf_path, preview_path = _paths(out, keys[v])
+        # Depth last: its presence (with the confidence) marks the view as done.
+        save_image(preview_path, _preview(depth))
+        write_pfm(conf_path, conf)
+        write_pfm(depth_path, depth)
+        written.append(scene.names[v])
+    return written
+
+
+# --------------------------------------------------------------------------- #
+# fusion
+# --------------------------------------------------------------------------- #
+
+
+def _depth_folder(folder: str | os.PathLike[str]) -> tuple[Path, Path | None]:
+    """``(depth folder, confidence folder or None)`` of an output or a depth folder."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{os.fspath(root)}: no such depth folder")
+    if (root / DEPTH_DIR).is_dir():
+        conf = root / CONFIDENCE_DIR
+        return root / DEPTH_DIR, conf if conf.is_dir() else None
+    sibling = root.parent / CONFIDENCE_DIR
+    return root, sibling if root.name == DEPTH_DIR and sibling.is_dir() else None
+
+
+def _pfm_size(path: Path) -> tuple[int, int]:
+    """``(H, W)`` from a PFM header, without reading the samples."""
+    with open(path, "rb") as f:
+        m = _PFM_HEADER.match(f.read(256))
+    if m is None:
+        raise SceneFormatError(path, "not a PFM file (expected 'PF' or 'Pf', width, height, scale)")
+    if m.group(1) != b"Pf":
+        raise SceneFormatError(path, "a 3-channel PFM; a depth map has one channel")
+    return int(m.group(3)), int(m.group(2))
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """``(H, W)`` of an image file, from its header."""
+    pil = require("PIL.Image", "reading image sizes")
+    try:
+        with pil.open(path) as img:
+            w, h = img.size
+    except (OSError, ValueError, SyntaxError) as exc:
+        raise SceneFormatError(path, f"does not decode as an image ({exc})") from None
+    return int(h), int(w)
+
+
+def _scale_intrinsics(
+    K: npt.NDArray[np.float64], src: tuple[int, int], dst: tuple[int, int]
+) -> npt.NDArray[np.float64]:
+    """``K`` of an image of size ``src`` resized to ``dst`` (as resize_with_intrinsics)."""
+    sy, sx = dst[0] / src[0], dst[1] / src[1]
+    K2 = np.array(K, dtype=np.float64)
+    K2[0, :] *= sx
+    K2[1, :] *= sy
+    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return K2
+
+
+def fuse_scene(
+    scene_dir: str | os.PathLike[str],
+    depth_dir: str | os.PathLike[str],
+    out_ply: str | os.PathLike[str],
+    *,
+    format: SceneFormat | None = None,
+    num_src: int = 10,
+    min_consistent: int = 3,
+    max_reproj_px: float = 1.0,
+    max_rel_depth: float = 0.01,
+    min_confidence: float | None = None,
+    normals: bool = False,
+    progress: bool = True,
+) -> FusedCloud:
+    """Fuse a scene's depth maps into one coloured point cloud and write it as PLY.
+
+    The cameras and view selection come from the scene folder
+    (:func:`gdmvs.io.load_scene`); the depth maps from ``depth_dir``: an
+    output folder of :func:`estimate_scene_depths` (``depth/`` and
+    ``confidence/`` inside) or a folder of ``<key>.pfm`` files (``<key>`` from
+    :func:`view_key`, e.g. an MVSNet scene's ground-truth ``depths/``). Views
+    without a depth map take no part. A depth map of another size than its
+    image is fused at its own size: the image and ``K`` are resized to it.
+    Only the current reference view and its sources are held in memory.
+
+    Args:
+        scene_dir: the scene folder, as for :func:`estimate_scene_depths`.
+        depth_dir: the folder of depth maps, see above.
+        out_ply: the output ``.ply`` (binary; colours, and normals if asked).
+        format: ``"mvsnet"`` or ``"colmap"``; ``None`` detects it.
+        num_src: the most sources each depth map is checked against.
+        min_consistent: least number of consistent sources per kept pixel.
+        max_reproj_px: largest round-trip distance in pixels (exclusive).
+        max_rel_depth: largest relative depth difference (exclusive).
+        min_confidence: keep only pixels with confidence above it; needs a
+            ``confidence/`` folder beside the depth maps.
+        normals: estimate and write normals.
+        progress: show a tqdm bar over reference views.
+
+    Returns:
+        The fused cloud (also written to ``out_ply``), world coordinates.
+
+    Raises:
+        FileNotFoundError: when ``scene_dir`` or ``depth_dir`` does not exist.
+        SceneFormatError: naming the file, on a malformed scene or depth map,
+            or when no view has a depth map or a confidence map is missing.
+        InputError: on bad thresholds.
+
+    Example:
+        >>> import tempfile
+        >>> from gdmvs.data.synthetic import render_scene
+        >>> from gdmvs.io import read_ply, write_mvsnet_scene
+        >>> s = render_scene(0, 32, 40, num_views=4, scale=1.0)
+        >>> root = Path(tempfile.mkdtemp())
+        >>> images = s.images.permute(0, 2, 3, 1).numpy()
+        >>> write_mvsnet_scene(root, images, s.K.numpy(), s.poses.numpy(), depths=s.depths.numpy())
+        >>> cloud = fuse_scene(root, root / "depths", root / "cloud.ply", min_consistent=1,
+        ...                    progress=False)
+        >>> len(cloud) > 1000, read_ply(root / "cloud.ply")["xyz"].shape == cloud.xyz.shape
+        (True, True)
+    """
+    scene = load_scene(scene_dir, format=format, num_src=num_src)
+    keys = _scene_keys(scene)
+    depth_root, conf_root = _depth_folder(depth_dir)
+    if min_confidence is not None and conf_root is None:
+        raise SceneFormatError(
+            depth_root.parent if depth_root.name == DEPTH_DIR else depth_root,
+            f"min_confidence needs a {CONFIDENCE_DIR}/ folder beside {DEPTH_DIR}/",
+        )
+    have = [v for v in range(len(scene)) if (depth_root / f"{keys[v]}.pfm").is_file()]
+    if not have:
+        raise SceneFormatError(
+            depth_root,
+            f"no depth map for any view of the scene (expected e.g. {keys[0]}.pfm)",
+        )
+    present = set(have)
+    Ks = np.array(scene.K)
+    sizes: dict[int, tuple[int, int]] = {}
+    for v in have:
+        size = _pfm_size(depth_root / f"{keys[v]}.pfm")
+        image_size = _image_size(scene.image_paths[v])
+        if size != image_size:
+            Ks[v] = _scale_intrinsics(scene.K[v], image_size, size)
+        sizes[v] = size
+    sources = {v: [s for s in scene.sources[v] if s in present] for v in have}
+
+    def load(view: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        path = depth_root / f"{keys[view]}.pfm"
+        depth = read_pfm(path)
+        if depth.ndim != 2:
+            raise SceneFormatError(path, "a 3-channel PFM; a depth map has one channel")
+        conf = None
+        if min_confidence is not None and conf_root is not None:
+            conf_path = conf_root / f"{keys[view]}.pfm"
+            if not conf_path.is_file():
+                raise SceneFormatError(conf_path, "missing: min_confidence needs it")
+            conf = read_pfm(conf_path)
+            if conf.shape != depth.shape:
+                raise SceneFormatError(
+                    conf_path, f"size {conf.shape} differs from its depth map's {depth.shape}"
+                )
+        image = load_image(scene.image_paths[view])
+        if image.shape[:2] != depth.shape:
+            image = resize_with_intrinsics(image, scene.K[view], depth.shape, "bilinear")[0]
+        return depth, conf, image
+
+    cloud = fuse_depth_maps(
+        load,
+        None,
+        Ks,
+        scene.poses,
+        sources,
+        min_consistent=min_consistent,
+        max_reproj_px=max_reproj_px,
+        max_rel_depth=max_rel_depth,
+        min_confidence=min_confidence,
+        normals=normals,
+        progress=progress,
+    )
+    write_ply(out_ply, cloud.xyz, cloud.rgb, cloud.normals)
+    return cloud
+
+
+# --------------------------------------------------------------------------- #
+# evaluation
+# --------------------------------------------------------------------------- #
+
+
+def _pfm_files(root: Path) -> dict[str, Path]:
+    return {p.relative_to(root).with_suffix("").as_posix(): p for p in sorted(root.rglob("*.pfm"))}
+
+
+def evaluate_depth_maps(
+    pred_dir: str | os.PathLike[str], gt_dir: str | os.PathLike[str]
+) -> dict[str, dict[str, float]]:
+    """Score a folder of depth maps against a ground-truth folder, file by file.
+
+    Files are matched by their path without extension (``<key>.pfm``,
+    sub-folders included); ``pred_dir`` may also be an output folder of
+    :func:`estimate_scene_depths` (its ``depth/`` is used). A prediction of
+    another size than its ground truth is resized to it (nearest). Ground
+    truth without a prediction is left out (the caller can compare counts).
+
+    Args:
+        pred_dir: folder of predicted ``.pfm`` depth maps.
+        gt_dir: folder of ground-truth ``.pfm`` depth maps (``<= 0`` invalid).
+
+    Returns:
+        ``{key: depth_metrics(pred, gt)}`` for every matched file, in key order
+        (see :func:`gdmvs.metrics.depth_metrics`).
+
+    Raises:
+        FileNotFoundError: when a folder does not exist.
+        SceneFormatError: when no file matches, or a file is not a PFM.
+
+    Example:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> write_pfm(root / "gt" / "a.pfm", np.full((4, 5), 2.0))
+        >>> write_pfm(root / "pred" / "a.pfm", np.full((4, 5), 2.2))
+        >>> round(evaluate_depth_maps(root / "pred", root / "gt")["a"]["abs_rel"], 6)
+        0.1
+    """
+    pred_root, _ = _depth_folder(pred_dir)
+    gt_root = Path(gt_dir)
+    if not gt_root.is_dir():
+        raise FileNotFoundError(f"{os.fspath(gt_root)}: no such ground-truth folder")
+    preds, gts = _pfm_files(pred_root), _pfm_files(gt_root)
+    common = sorted(set(preds) & set(gts))
+    if not common:
+        raise SceneFormatError(
+            pred_root, f"no .pfm file here has a namesake in {os.fspath(gt_root)}"
+        )
+    out = {}
+    for key in common:
+        pred, gt = read_pfm(preds[key]), read_pfm(gts[key])
+        for p, a in ((preds[key], pred), (gts[key], gt)):
+            if a.ndim != 2:
+                raise SceneFormatError(p, "a 3-channel PFM; a depth map has one channel")
+        if pred.shape != gt.shape:
+            pred = resize_with_intrinsics(pred, np.eye(3), gt.shape, "nearest")[0]
+        # Invalid predictions (NaN/Inf) count as misses, like zeros.
+        pred = np.where(np.isfinite(pred), pred, 0.0)
+        try:
+            out[key] = depth_metrics(pred, gt)
+        except InputError as exc:
+            raise SceneFormatError(gts[key], f"cannot be scored: {exc}") from exc
+    return out

@@ -1,0 +1,447 @@
+"""Scenes in, point clouds out: gdmvs.scene_depth and the depth / fuse / eval commands."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gdmvs import GDPoseMVS, preset, save_model
+from gdmvs.api import DepthPredictor
+from gdmvs.cli import main
+from gdmvs.data.synthetic import render_scene
+from gdmvs.errors import InputError
+from gdmvs.io import (
+    load_image,
+    load_scene,
+    read_pfm,
+    read_ply,
+    write_colmap_text,
+    write_mvsnet_scene,
+    write_pfm,
+)
+from gdmvs.metrics import DEPTH_METRIC_KEYS, pointcloud_metrics
+from gdmvs.scene_depth import (
+    estimate_scene_depths,
+    evaluate_depth_maps,
+    fuse_scene,
+    shard_views,
+    view_key,
+)
+
+pytest.importorskip("PIL.Image")
+pytest.importorskip("pycolmap")
+pytest.importorskip("scipy")
+
+H, W, V = 64, 80, 5
+ITERS = (2, 1)  # the network's quality is not under test here: keep it quick
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+
+# --- fixtures -------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synth():
+    return render_scene(3, H, W, num_views=V, rig="ring", scale=1.0)
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory) -> Path:
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "small.safetensors"
+    net = GDPoseMVS(preset("small"))
+    save_model(net, path, metadata={"purpose": "tests"})
+    return path
+
+
+def _images(s) -> np.ndarray:
+    return (s.images.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+
+
+def _back_project(s, v: int, step: int = 1) -> np.ndarray:
+    """World points of view ``v``'s ground-truth depth, every ``step``-th pixel, row-major."""
+    d = s.depths[v].double().numpy()[::step, ::step]
+    rows, cols = np.mgrid[0 : d.shape[0] * step : step, 0 : d.shape[1] * step : step]
+    pix = np.stack([cols, rows, np.ones_like(cols)], -1).reshape(-1, 3).astype(np.float64)
+    X = (pix @ np.linalg.inv(s.K[v].double().numpy()).T) * d.reshape(-1, 1)
+    P = s.poses[v].double().numpy()
+    return (X - P[:3, 3]) @ P[:3, :3]  # R^T (X - t)
+
+
+def _world_points(s, step: int = 1) -> np.ndarray:
+    """The ground-truth surface: every view's depth, back-projected."""
+    return np.concatenate([_back_project(s, v, step) for v in range(len(s.depths))])
+
+
+def _covisible_points(s, min_views: int) -> np.ndarray:
+    """Ground-truth points that at least ``min_views`` other views see (nearest-pixel z test).
+
+    Fusion can only recover these: a surface no source sees cannot be checked.
+    """
+    K, P, D = s.K.double().numpy(), s.poses.double().numpy(), s.depths.double().numpy()
+    h, w = D.shape[1:]
+    out = []
+    for v in range(len(D)):
+        X = _back_project(s, v)
+        seen = np.zeros(len(X), dtype=int)
+        for u in range(len(D)):
+            if u == v:
+                continue
+            Xu = X @ P[u, :3, :3].T + P[u, :3, 3]
+            z = Xu[:, 2]
+            uv = Xu @ K[u].T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x, y = np.round(uv[:, 0] / z), np.round(uv[:, 1] / z)
+            ok = (z > 0) & (x >= 0) & (x < w) & (y >= 0) & (y < h)
+            d = np.zeros_like(z)
+            d[ok] = D[u][y[ok].astype(int), x[ok].astype(int)]
+            seen += ok & (np.abs(d - z) < 0.02 * z)
+        out.append(X[seen >= min_views])
+    return np.concatenate(out)
+
+
+def make_scene(root: Path, s, layout: str) -> Path:
+    """Write ``s`` as an MVSNet scene (with GT depths/) or a COLMAP workspace."""
+    images = _images(s)
+    K, poses = s.K.double().numpy(), s.poses.double().numpy()
+    if layout == "mvsnet":
+        write_mvsnet_scene(root, images, K, poses, depths=s.depths.numpy())
+        return root
+    from gdmvs.io import save_image
+
+    names = [f"img_{i}.png" for i in range(len(images))]
+    for name, img in zip(names, images, strict=True):
+        save_image(root / "images" / name, img)
+    write_colmap_text(root / "sparse", names, K, poses, _world_points(s, 8), image_size=(H, W))
+    return root
+
+
+@pytest.fixture(params=["mvsnet", "colmap"])
+def scene(request, tmp_path, synth) -> Path:
+    return make_scene(tmp_path / request.param, synth, request.param)
+
+
+@pytest.fixture
+def mvsnet_scene(tmp_path, synth) -> Path:
+    return make_scene(tmp_path / "mvsnet", synth, "mvsnet")
+
+
+def run_depth(scene_dir: Path, out: Path, weights: Path, **kw) -> list[str]:
+    kw.setdefault("iters", ITERS)
+    return estimate_scene_depths(
+        scene_dir, out, weights=weights, device="cpu", progress=False, **kw
+    )
+
+
+def files_of(folder: Path) -> dict[str, bytes]:
+    return {
+        p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*") if p.is_file()
+    }
+
+
+def count_calls(monkeypatch, fail_after: int | None = None) -> list[tuple[int, ...]]:
+    """Wrap DepthPredictor.__call__: record the reference's shape; raise after some calls."""
+    calls: list[tuple[int, ...]] = []
+    original = DepthPredictor.__call__
+
+    def wrapper(self, ref, *args, **kwargs):
+        if fail_after is not None and len(calls) >= fail_after:
+            raise RuntimeError("simulated crash")
+        calls.append(tuple(np.asarray(ref).shape))
+        return original(self, ref, *args, **kwargs)
+
+    monkeypatch.setattr(DepthPredictor, "__call__", wrapper)
+    return calls
+
+
+# --- depth for every view --------------------------------------------------------
+
+
+def test_every_view_gets_depth_confidence_and_preview(scene, tmp_path, weights):
+    out = tmp_path / "out"
+    names = run_depth(scene, out, weights)
+    expected = load_scene(scene).names
+    assert names == expected
+    for name in expected:
+        key = view_key(name)
+        depth = read_pfm(out / "depth" / f"{key}.pfm")
+        conf = read_pfm(out / "confidence" / f"{key}.pfm")
+        preview = load_image(out / "preview" / f"{key}.png")
+        assert depth.shape == conf.shape == (H, W)
+        assert preview.shape == (H, W, 3)
+        assert np.isfinite(depth).all() and (depth > 0).all()
+        assert ((conf >= 0) & (conf <= 1)).all()
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]
+
+
+def test_max_size_runs_smaller_and_writes_the_input_resolution(
+    mvsnet_scene, tmp_path, weights, monkeypatch
+):
+    calls = count_calls(monkeypatch)
+    run_depth(mvsnet_scene, tmp_path / "out", weights, max_size=40)
+    assert calls == [(32, 40, 3)] * V
+    for v in range(V):
+        assert read_pfm(tmp_path / "out" / "depth" / f"{v:08d}.pfm").shape == (H, W)
+        assert read_pfm(tmp_path / "out" / "confidence" / f"{v:08d}.pfm").shape == (H, W)
+        assert load_image(tmp_path / "out" / "preview" / f"{v:08d}.png").shape == (H, W, 3)
+    with pytest.raises(InputError, match="max_size"):
+        run_depth(mvsnet_scene, tmp_path / "out2", weights, max_size=8)
+
+
+def test_interrupted_run_resumes_to_the_same_files(mvsnet_scene, tmp_path, weights, monkeypatch):
+    clean = tmp_path / "clean"
+    run_depth(mvsnet_scene, clean, weights)
+
+    resumed = tmp_path / "resumed"
+    with monkeypatch.context() as m:
+        count_calls(m, fail_after=2)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            run_depth(mvsnet_scene, resumed, weights)
+    done = sorted(p.name for p in (resumed / "depth").iterdir())
+    assert done == ["00000000.pfm", "00000001.pfm"]
+    assert not [p for p in resumed.rglob("*") if ".tmp" in p.name]
+
+    names = run_depth(mvsnet_scene, resumed, weights)
+    assert names == [f"{v:08d}.png" for v in range(2, V)]
+    assert files_of(resumed) == files_of(clean)
+
+
+def test_rerun_skips_finished_views(mvsnet_scene, tmp_path, weights, monkeypatch):
+    out = tmp_path / "out"
+    run_depth(mvsnet_scene, out, weights)
+    mtimes = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    calls = count_calls(monkeypatch)
+    assert run_depth(mvsnet_scene, out, weights) == []
+    assert calls == []
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == mtimes
+
+    # A view missing its confidence (or depth) is redone; a missing preview is redrawn.
+    (out / "confidence" / "00000003.pfm").unlink()
+    preview = (out / "preview" / "00000001.png").read_bytes()
+    (out / "preview" / "00000001.png").unlink()
+    assert run_depth(mvsnet_scene, out, weights) == ["00000003.png"]
+    assert len(calls) == 1
+    assert (out / "preview" / "00000001.png").read_bytes() == preview
+
+
+def test_shards_cover_every_view_once(mvsnet_scene, tmp_path, weights, monkeypatch):
+    out = tmp_path / "out"
+    a = run_depth(mvsnet_scene, out, weights, shard=(0, 2))
+    b = run_depth(mvsnet_scene, out, weights, shard=(1, 2))
+    assert a == ["00000000.png", "00000002.png", "00000004.png"]
+    assert b == ["00000001.png", "00000003.png"]
+    assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{v:08d}.pfm" for v in range(V)]
+
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    assert shard_views(V) == [1, 3]
+    assert shard_views(V, (0, 1)) == list(range(V))
+    with pytest.raises(InputError, match="shard"):
+        shard_views(V, (2, 2))
+
+
+def test_view_key_keeps_subfolders_and_refuses_escapes():
+    assert view_key("a/b/c.jpg") == "a/b/c"
+    with pytest.raises(InputError):
+        view_key("../x.png")
+
+
+# --- clear errors through the CLI ------------------------------------------------
+
+
+def _break_cams(root: Path) -> str:
+    (root / "cams" / "00000002_cam.txt").unlink()
+    return "00000002_cam.txt"
+
+
+def _break_pair(root: Path) -> str:
+    (root / "images" / "00000004.png").unlink()
+    return "pair.txt"
+
+
+def _break_image(root: Path) -> str:
+    (root / "images" / "00000001.png").write_bytes(b"not a png at all")
+    return "00000001.png"
+
+
+def _break_colmap_camera(root: Path) -> str:
+    cams = root / "sparse" / "cameras.txt"
+    lines = [
+        line if line.startswith("#") else line.replace(" PINHOLE ", " OPENCV ") + " 0 0 0 0"
+        for line in cams.read_text().splitlines()
+    ]
+    cams.write_text("\n".join(lines) + "\n")
+    return "cameras.txt"
+
+
+@pytest.mark.parametrize(
+    ("layout", "breaker"),
+    [
+        ("mvsnet", _break_cams),
+        ("mvsnet", _break_pair),
+        ("mvsnet", _break_image),
+        ("colmap", _break_colmap_camera),
+    ],
+)
+def test_malformed_scene_gives_a_clear_error(layout, breaker, tmp_path, synth, weights, capsys):
+    root = make_scene(tmp_path / layout, synth, layout)
+    culprit = breaker(root)
+    args = ["depth", str(root), "--out", str(tmp_path / "out"), "--weights", str(weights)]
+    code = main([*args, "--device", "cpu", "--iters", "1", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("gdmvs depth: error: ")
+    assert culprit in err
+    if breaker is _break_colmap_camera:
+        assert "OPENCV" in err and "undistort" in err
+
+
+def test_missing_scene_folder_is_an_error_not_a_traceback(tmp_path, capsys):
+    assert main(["depth", str(tmp_path / "nope"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("gdmvs depth: error: ") and "nope" in err
+
+
+def test_bad_shard_argument_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["depth", str(tmp_path), "--out", str(tmp_path), "--shard", "3/2"])
+    assert exc.value.code == 2
+    assert "i/n" in capsys.readouterr().err
+
+
+def test_python_m_gdmvs_depth(mvsnet_scene, tmp_path, weights):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(SRC)}
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "gdmvs", "depth", str(mvsnet_scene), "--out", str(out)]
+    cmd += ["--weights", str(weights), "--device", "cpu", "--iters", "1", "1", "--shard", "1/2"]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "wrote 2 depth maps" in res.stdout
+    assert sorted(p.name for p in (out / "depth").iterdir()) == ["00000001.pfm", "00000003.pfm"]
+
+
+# --- fusion ----------------------------------------------------------------------
+
+
+def _check_cloud(xyz: np.ndarray, s, min_consistent: int) -> None:
+    """Fused points lie on the surface and cover what enough views see.
+
+    Cameras stand 2 to 5 units from the objects (scale 1) and a pixel spans
+    about 0.03 at 80 px wide; a 0.25 px slip of the principal point would
+    move points by about 0.01. Coarser depth maps get proportionally more room.
+    """
+    coarse = W / s.depths.shape[-1]
+    acc = pointcloud_metrics(xyz, _world_points(s), downsample=None, max_dist=1.0)
+    comp = pointcloud_metrics(
+        xyz, _covisible_points(s, min_consistent), downsample=None, max_dist=1.0
+    )
+    assert acc["accuracy"] < 5e-3 * coarse, acc
+    assert comp["completeness"] < 1e-2 * coarse, comp
+
+
+def test_fusing_ground_truth_depth_recovers_the_surface(scene, tmp_path, synth):
+    depth_dir = scene / "depths"
+    if not depth_dir.is_dir():  # COLMAP: put the GT depths where estimate would
+        for v, name in enumerate(load_scene(scene).names):
+            write_pfm(tmp_path / "gt" / "depth" / f"{view_key(name)}.pfm", synth.depths[v].numpy())
+        depth_dir = tmp_path / "gt"
+    ply = tmp_path / "cloud.ply"
+    cloud = fuse_scene(scene, depth_dir, ply, min_consistent=2, progress=False)
+    data = read_ply(ply)
+    assert len(cloud) > 0.5 * V * H * W
+    np.testing.assert_array_equal(data["xyz"], cloud.xyz)
+    np.testing.assert_array_equal(data["rgb"], cloud.rgb)
+    assert "normals" not in data or data["normals"] is None
+    _check_cloud(cloud.xyz, synth, min_consistent=2)
+
+
+def test_fusing_depth_at_another_resolution(mvsnet_scene, tmp_path):
+    # The same scene rendered at half size: exact depth maps for the halved cameras.
+    half = render_scene(3, H // 2, W // 2, num_views=V, rig="ring", scale=1.0)
+    for v in range(V):
+        write_pfm(tmp_path / "half" / f"{v:08d}.pfm", half.depths[v].numpy())
+    cloud = fuse_scene(
+        mvsnet_scene, tmp_path / "half", tmp_path / "c.ply", min_consistent=2, progress=False
+    )
+    assert len(cloud) > 0.5 * V * (H // 2) * (W // 2)
+    _check_cloud(cloud.xyz, half, min_consistent=2)
+
+
+def test_fuse_reads_confidence_and_writes_normals(mvsnet_scene, tmp_path, synth):
+    out = tmp_path / "out"
+    for v in range(V):
+        write_pfm(out / "depth" / f"{v:08d}.pfm", synth.depths[v].numpy())
+        write_pfm(out / "confidence" / f"{v:08d}.pfm", np.full((H, W), 0.0 if v == 0 else 0.9))
+    ply = tmp_path / "c.ply"
+    cloud = fuse_scene(
+        mvsnet_scene, out, ply, min_consistent=1, min_confidence=0.5, normals=True, progress=False
+    )
+    assert sorted(set(cloud.view_index.tolist())) == [1, 2, 3, 4]
+    normals = read_ply(ply)["normals"]
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+
+
+def test_fuse_with_nothing_consistent_writes_an_empty_cloud(mvsnet_scene, tmp_path):
+    # Every view has V - 1 sources, so demanding V consistent ones keeps nothing.
+    ply = tmp_path / "empty.ply"
+    cloud = fuse_scene(mvsnet_scene, mvsnet_scene / "depths", ply, min_consistent=V, progress=False)
+    assert len(cloud) == 0
+    assert read_ply(ply)["xyz"].shape == (0, 3)
+
+
+def test_fuse_cli(mvsnet_scene, tmp_path, capsys):
+    ply = tmp_path / "c.ply"
+    args = ["fuse", str(mvsnet_scene), str(mvsnet_scene / "depths"), "--out", str(ply)]
+    assert main([*args, "--min-consistent", "2", "--normals", "--no-progress"]) == 0
+    assert "points to" in capsys.readouterr().out
+    assert read_ply(ply)["xyz"].shape[0] > 0
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["fuse", str(mvsnet_scene), str(empty), "--out", str(ply), "--no-progress"]) == 2
+    assert "no depth map for any view" in capsys.readouterr().err
+    assert main([*args, "--min-confidence", "0.5", "--no-progress"]) == 2
+    assert "confidence" in capsys.readouterr().err
+
+
+# --- evaluation ------------------------------------------------------------------
+
+
+def test_eval_depth_maps_perfect_for_ground_truth(mvsnet_scene, capsys):
+    depths = str(mvsnet_scene / "depths")
+    assert main(["eval", "--depth", depths, "--gt", depths]) == 0
+    out = capsys.readouterr().out
+    header, *rows = out.strip().splitlines()
+    assert header.split() == ["view", *DEPTH_METRIC_KEYS]
+    mean = next(r for r in rows if r.startswith("mean")).split()[1:]
+    values = dict(zip(DEPTH_METRIC_KEYS, map(float, mean), strict=True))
+    assert values["abs_rel"] == values["rmse"] == values["mae"] == 0.0
+    assert values["delta_1.05"] == values["delta_1.25"] == 1.0
+    assert f"{V} depth maps scored" in out
+
+
+def test_evaluate_depth_maps_scores_by_name(tmp_path):
+    write_pfm(tmp_path / "gt" / "a.pfm", np.full((4, 6), 2.0))
+    write_pfm(tmp_path / "gt" / "b.pfm", np.full((4, 6), 2.0))
+    write_pfm(tmp_path / "pred" / "depth" / "a.pfm", np.full((2, 3), 2.5))  # other size
+    res = evaluate_depth_maps(tmp_path / "pred", tmp_path / "gt")
+    assert list(res) == ["a"]
+    assert res["a"]["abs_rel"] == pytest.approx(0.25)
+
+
+def test_eval_cloud_perfect_for_ground_truth(tmp_path, synth, capsys):
+    from gdmvs.io import write_ply
+
+    ply = tmp_path / "gt.ply"
+    write_ply(ply, _world_points(synth, 4))
+    assert main(["eval", "--cloud", str(ply), "--gt", str(ply), "--threshold", "0.01"]) == 0
+    lines = dict(line.split() for line in capsys.readouterr().out.strip().splitlines())
+    assert float(lines["accuracy"]) == float(lines["completeness"]) == 0.0
+    assert float(lines["overall"]) == 0.0
+    assert float(lines["fscore"]) == 1.0
