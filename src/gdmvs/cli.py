@@ -11,6 +11,23 @@ from pathlib import Path
 __all__ = ["main"]
 
 
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from gdmvs.demo import run_demo
+
+    res = run_demo(
+        args.out,
+        seed=args.seed,
+        size=(args.size[0], args.size[1]),
+        views=args.views,
+        weights=args.weights,
+        device=args.device,
+    )
+    print(f"AbsRel {res.abs_rel:.4f}   delta<1.05 {res.delta_105:.3f}   time {res.seconds:.2f} s")
+    for f in res.files:
+        print(f"wrote {f}")
+    return 0
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     from gdmvs.weights import bundled_weights_path, load_model, read_metadata
 
@@ -223,6 +240,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="gdmvs", description="Depth-range-free multi-view stereo.")
     p.add_argument("--version", action="version", version=f"gdmvs {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("demo", help="estimate the depth of a procedural scene and write pictures")
+    s.add_argument("--out", default="demo_out", help="output folder")
+    s.add_argument(
+        "--seed", type=int, default=1_000_000, help="scene seed (default: held-out scene 0)"
+    )
+    s.add_argument("--size", type=int, nargs=2, default=[256, 320], metavar=("H", "W"))
+    s.add_argument("--views", type=int, default=5, help="views, reference included")
+    s.add_argument("--weights", help="a .safetensors file (default: the bundled weights)")
+    s.add_argument("--device", help="cpu or cuda")
+    s.set_defaults(func=_cmd_demo)
 
     s = sub.add_parser("info", help="print a weights file's metadata and parameter count")
     s.add_argument("file", nargs="?", help="a .safetensors file (default: the bundled weights)")
