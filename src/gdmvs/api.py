@@ -60,7 +60,8 @@ def _to_tensor(x: object, arg: str, view: int | None = None) -> Tensor:
     if isinstance(x, np.ndarray):
         if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
             raise InputTypeError(arg, "a numeric array", x, view)
-        return torch.from_numpy(np.ascontiguousarray(x))
+        # A copy when read-only (torch warns on non-writable arrays) or strided.
+        return torch.from_numpy(np.array(x) if not x.flags.writeable else np.ascontiguousarray(x))
     if isinstance(x, str | os.PathLike):
         raise InputTypeError(
             arg,
@@ -89,9 +90,7 @@ def _image(x: object, arg: str, view: int | None, batched: bool) -> Tensor:
         t = t.permute(0, 3, 1, 2)
     channels = t.shape[1]
     if channels != 3:
-        raise InputError(
-            arg, f"3 colour channels in layout {layout}", f"{channels}", view
-        )
+        raise InputError(arg, f"3 colour channels in layout {layout}", f"{channels}", view)
     if t.dtype == torch.uint8:
         return t.float() / 255.0
     if not t.is_floating_point():
@@ -283,7 +282,6 @@ class DepthPredictor:
             device, else CPU.
 
     Example:
-        >>> import tempfile, pathlib
         >>> from gdmvs.config import preset
         >>> pred = DepthPredictor(model=GDPoseMVS(preset("small")))
         >>> pred.device

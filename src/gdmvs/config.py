@@ -7,6 +7,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from gdmvs.errors import InputError
+
 __all__ = ["PRESETS", "ModelConfig", "StageConfig", "preset"]
 
 
@@ -80,18 +82,15 @@ class ModelConfig:
                 v = getattr(stage, f.name)
                 low = 0 if f.name in ("iters", "radius") else 1
                 if not isinstance(v, int) or v < low:
-                    raise ValueError(
-                        f"ModelConfig.{name}.{f.name}: expected an int >= {low}, got {v!r}"
-                    )
+                    raise InputError(f"ModelConfig.{name}.{f.name}", f"an int >= {low}", repr(v))
         if self.attn_dim % self.attn_heads:
-            raise ValueError(
-                f"ModelConfig.attn_dim: expected a multiple of attn_heads={self.attn_heads}, "
-                f"got {self.attn_dim}"
+            raise InputError(
+                "ModelConfig.attn_dim",
+                f"a multiple of attn_heads={self.attn_heads}",
+                str(self.attn_dim),
             )
         if len(self.encoder_dims) != 4:
-            raise ValueError(
-                f"ModelConfig.encoder_dims: expected 4 ints, got {self.encoder_dims!r}"
-            )
+            raise InputError("ModelConfig.encoder_dims", "4 ints", repr(self.encoder_dims))
 
     def replace(self, **changes: Any) -> ModelConfig:
         """A copy with some fields changed (configs are never mutated)."""
@@ -107,11 +106,13 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        """Inverse of :meth:`to_dict`; unknown keys raise :class:`~gdmvs.errors.InputError`."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
         if unknown:
-            raise ValueError(f"ModelConfig: unknown fields {sorted(unknown)}")
+            raise InputError(
+                "ModelConfig", f"fields among {sorted(known)}", f"unknown {sorted(unknown)}"
+            )
         kw = dict(d)
         for name in ("coarse", "fine"):
             if name in kw and isinstance(kw[name], dict):
@@ -170,4 +171,4 @@ def preset(name: str) -> ModelConfig:
     try:
         return PRESETS[name]
     except KeyError:
-        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}") from None
+        raise InputError("preset", f"one of {sorted(PRESETS)}", repr(name)) from None

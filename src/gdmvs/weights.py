@@ -244,7 +244,8 @@ def load_model(
     p = bundled_weights_path() if path is None else Path(path)
     meta = read_metadata(p)
     try:
-        tensors = load_file(str(p))
+        # Files written by other tools may carry DDP / torch.compile prefixes.
+        tensors = {_strip(k): v for k, v in load_file(str(p)).items()}
     except (SafetensorError, OSError) as e:
         raise WeightsError(f"{p}: cannot read tensors ({e})") from None
     model = GDPoseMVS(meta["config"])

@@ -1,0 +1,142 @@
+"""The examples run, the notebook is what its generator writes, the figure script works.
+
+Everything runs without installing the package: subprocesses and the notebook
+kernel get ``PYTHONPATH=src`` (and ``OMP_NUM_THREADS=1``, to stay polite on
+shared machines).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    path = [str(ROOT / "src"), *filter(None, env.get("PYTHONPATH", "").split(os.pathsep))]
+    env.update(PYTHONPATH=os.pathsep.join(path), OMP_NUM_THREADS="1", MPLBACKEND="Agg")
+    return env
+
+
+def check_png(path: Path) -> tuple[int, int]:
+    """Assert a complete PNG; return its (width, height)."""
+    assert path.is_file(), f"{path} was not written"
+    data = path.read_bytes()
+    assert data.startswith(PNG_MAGIC), f"{path} is not a PNG"
+    Image = pytest.importorskip("PIL.Image")
+    with Image.open(path) as im:
+        im.load()  # decodes every pixel: a truncated file fails here
+        return im.size
+
+
+def load_module(path: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(f"_test_{path.stem}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_example_script_writes_a_figure(tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, str(EXAMPLES / "estimate_depth.py"), "--out", str(out)]
+    cmd += ["--size", "64", "80", "--views", "3", "--seed", "1"]
+    proc = subprocess.run(
+        cmd, env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "AbsRel = " in proc.stdout
+    width, height = check_png(out / "example.png")
+    assert width > 2 * height  # four panels side by side
+
+
+def test_example_script_refuses_a_missing_weights_file(tmp_path):
+    cmd = [sys.executable, str(EXAMPLES / "estimate_depth.py"), "--out", str(tmp_path)]
+    cmd += ["--size", "32", "32", "--views", "2", "--weights", str(tmp_path / "none.safetensors")]
+    proc = subprocess.run(
+        cmd, env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode != 0
+    assert "none.safetensors: no such file" in proc.stderr
+
+
+def test_committed_notebook_is_what_make_notebook_generates():
+    pytest.importorskip("nbformat")
+    gen = load_module(EXAMPLES / "make_notebook.py")
+    committed = (EXAMPLES / "estimate_depth.ipynb").read_text(encoding="utf-8")
+    assert committed == gen.render(), (
+        "examples/estimate_depth.ipynb is stale: run `python examples/make_notebook.py`"
+    )
+
+
+def test_notebook_cells_come_from_the_script():
+    nbformat = pytest.importorskip("nbformat")
+    nb = nbformat.reads((EXAMPLES / "estimate_depth.ipynb").read_text(), as_version=4)
+    script = (EXAMPLES / "estimate_depth.py").read_text()
+    code = [c.source for c in nb.cells if c.cell_type == "code"]
+    assert "gdmvs.estimate_depth(" in "\n".join(code)
+    assert code[-1].rstrip().endswith("plt.show()")
+    # Every code line is a line of the script, but for the parameters and plt.show().
+    script_lines = {line.strip() for line in script.splitlines()}
+    own = ("seed =", "height, width =", "views =", "weights =", "plt.show()")
+    for source in code:
+        for line in source.splitlines():
+            if line.strip() and not line.startswith(own):
+                assert line.strip() in script_lines, f"notebook line not in the script: {line}"
+
+
+def test_make_notebook_rejects_an_unclosed_region():
+    pytest.importorskip("nbformat")
+    gen = load_module(EXAMPLES / "make_notebook.py")
+    with pytest.raises(ValueError, match="not closed"):
+        gen.regions("# %% A\nx = 1\n")
+    assert gen.regions("# %% A\n    x = 1\n# %% end\n") == [("A", "x = 1")]
+
+
+def test_notebook_executes(tmp_path, monkeypatch):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    # The kernel inherits this process's environment: gdmvs from src/, one thread,
+    # and matplotlib's inline backend (not Agg), so that plt.show() yields a PNG.
+    for key, value in child_env().items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.delenv("MPLBACKEND")
+    nb = nbformat.reads((EXAMPLES / "estimate_depth.ipynb").read_text(), as_version=4)
+    client = nbclient.NotebookClient(
+        nb,
+        timeout=300,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(tmp_path)}},
+    )
+    client.execute()
+    outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    text = "".join(o.get("text", "") for o in outputs if o.get("output_type") == "stream")
+    assert "AbsRel = " in text
+    assert any("image/png" in o.get("data", {}) for o in outputs), "the plot cell shows no figure"
+
+
+def test_conventions_figure_script_runs(tmp_path):
+    out = tmp_path / "conventions.png"
+    script = ROOT / "docs" / "figures" / "make_conventions_figure.py"
+    cmd = [sys.executable, str(script), "--out", str(out), "--dpi", "40"]
+    proc = subprocess.run(
+        cmd, env=child_env(), cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    check_png(out)
+
+
+def test_committed_conventions_figure_is_a_png():
+    width, height = check_png(ROOT / "docs" / "figures" / "conventions.png")
+    assert width > height > 400
