@@ -1,0 +1,14 @@
+"""Test-wide settings.
+
+Tests run on small tensors, where a second intra-op thread costs more than it
+gives (up to 25x slower on a busy 2-core machine). One thread per test
+process; `pytest -n 2` (pytest-xdist) uses both cores instead.
+"""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch
+
+torch.set_num_threads(1)
