@@ -192,3 +192,10 @@ def test_torchrun_launches_the_cli(tmp_path):
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert load_model(tmp_path / "run" / "final.safetensors") is not None
+
+
+def test_data_workers_give_the_same_run(tmp_path):
+    a = train(base_cfg(tmp_path / "a", epochs=1), progress=False)
+    b = train(base_cfg(tmp_path / "b", epochs=1, num_workers=2), progress=False)
+    for (k, v), (_, w) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(v, w), k

@@ -65,7 +65,7 @@ class TrainConfig:
         eval_every: held-out evaluation every this many steps (0: only at the end).
         eval_scenes: held-out synthetic scenes used by that evaluation.
         checkpoint_every: write a checkpoint every this many steps (0: each epoch).
-        num_workers: data-loading worker processes.
+        num_workers: DataLoader worker processes rendering or reading samples.
         iters: ``(coarse, fine)`` iterations during training.
         model: an explicit model configuration (overrides ``preset``).
     """
@@ -404,14 +404,21 @@ def train(
     bar = tqdm(
         total=stop, initial=step, disable=not (progress and dist.main), desc="train", unit="step"
     )
+    # The batch order is a pure function of the step, so workers and resumes see the same data.
+    order = [_batch_indices(cfg, n_items, k, dist.rank, dist.world) for k in range(step, stop)]
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_sampler=order,
+        num_workers=cfg.num_workers,
+        collate_fn=_collate,
+        pin_memory=device.type == "cuda",
+        persistent_workers=False,
+    )
     t0 = time.time()
-    while step < stop:
+    for batch in loader:
         for group in opt.param_groups:
             group["lr"] = _lr(cfg, step)
-        batch = _collate(
-            [dataset[i] for i in _batch_indices(cfg, n_items, step, dist.rank, dist.world)]
-        )
-        batch = {k: v.to(device) for k, v in batch.items()}
+        batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
             output = net(
                 batch["images"], batch["K"], batch["poses"], iters=cfg.iters, return_all=True
