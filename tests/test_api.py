@@ -9,18 +9,10 @@ import pytest
 import torch
 
 import gdmvs
+from _tiny import TINY
 from gdmvs import DepthPredictor, DepthResult, GDPoseMVS, InputError, InputTypeError, estimate_depth
 from gdmvs.api import prepare_inputs
-from gdmvs.config import ModelConfig, StageConfig
 
-TINY = ModelConfig(
-    coarse=StageConfig(2, 3, 2, 16, 16, 16, 16),
-    fine=StageConfig(1, 2, 1, 8, 16, 8, 8),
-    encoder_dims=(8, 8, 16, 16),
-    attn_dim=16,
-    attn_heads=2,
-    embed_dim=8,
-)
 H, W = 40, 56
 
 

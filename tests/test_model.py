@@ -7,19 +7,12 @@ import math
 import pytest
 import torch
 
+from _tiny import TINY
 from gdmvs.attention import full_attention, linear_attention
-from gdmvs.config import ModelConfig, StageConfig, preset
+from gdmvs.config import ModelConfig, preset
 from gdmvs.model import GDPoseMVS, scale_intrinsics
 from gdmvs.refine import convex_upsample, uncertainty
 
-TINY = ModelConfig(
-    coarse=StageConfig(3, 3, 2, 16, 16, 16, 16),
-    fine=StageConfig(2, 2, 1, 8, 16, 8, 8),
-    encoder_dims=(8, 8, 16, 16),
-    attn_dim=16,
-    attn_heads=2,
-    embed_dim=8,
-)
 FLAGS = ["use_pose_embedding", "use_uncertainty", "use_disparity_hidden", "use_multiview_attention"]
 
 

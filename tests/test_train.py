@@ -13,20 +13,11 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from gdmvs.config import ModelConfig, StageConfig
+from _tiny import TINY
 from gdmvs.data.synthetic import render_scene
 from gdmvs.model import GDPoseMVS, ModelOutput
 from gdmvs.train import TrainConfig, normalized_inverse_depth, sequence_loss, train
 from gdmvs.weights import load_model
-
-TINY = ModelConfig(
-    coarse=StageConfig(3, 3, 2, 16, 16, 16, 16),
-    fine=StageConfig(2, 2, 1, 8, 16, 8, 8),
-    encoder_dims=(8, 8, 16, 16),
-    attn_dim=16,
-    attn_heads=2,
-    embed_dim=8,
-)
 
 
 def base_cfg(out: Path, **kw) -> TrainConfig:

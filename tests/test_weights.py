@@ -7,24 +7,16 @@ import torch
 from safetensors.torch import save_file
 
 import gdmvs
+from _tiny import TINY
 from gdmvs import GDPoseMVS, WeightsError, load_model, save_model
 from gdmvs.cli import main
-from gdmvs.config import ModelConfig, StageConfig
+from gdmvs.config import ModelConfig
 from gdmvs.weights import (
     FORMAT_VERSION,
     bundled_weights_path,
     convert_checkpoint,
     read_metadata,
     save_state,
-)
-
-TINY = ModelConfig(
-    coarse=StageConfig(2, 3, 2, 16, 16, 16, 16),
-    fine=StageConfig(1, 2, 1, 8, 16, 8, 8),
-    encoder_dims=(8, 8, 16, 16),
-    attn_dim=16,
-    attn_heads=2,
-    embed_dim=8,
 )
 
 

@@ -27,6 +27,7 @@ import torch
 from tqdm.auto import tqdm
 
 from gdmvs.errors import InputError, InputTypeError, check_finite, check_shape, where
+from gdmvs.geometry import inverse_pose, pixel_grid
 
 __all__ = [
     "Consistency",
@@ -203,24 +204,10 @@ def _check_positive(value: float, arg: str) -> None:
         raise InputError(arg, "a finite number > 0", repr(value))
 
 
-def _inv_rigid(T: torch.Tensor) -> torch.Tensor:
-    # A world-to-camera pose is rigid: its inverse is [R^T | -R^T t], no general inverse.
-    R, t = T[..., :3, :3], T[..., :3, 3:]
-    out = torch.zeros_like(T)
-    out[..., :3, :3] = R.transpose(-1, -2)
-    out[..., :3, 3:] = -R.transpose(-1, -2) @ t
-    out[..., 3, 3] = 1
-    return out
-
-
 def _pixel_grid(h: int, w: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
     """Return ``(H*W, 3)`` homogeneous pixel centres ``(u, v, 1)``, row-major."""
-    v, u = torch.meshgrid(
-        torch.arange(h, dtype=dtype, device=device),
-        torch.arange(w, dtype=dtype, device=device),
-        indexing="ij",
-    )
-    return torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(-1, 3)
+    pix = pixel_grid(h, w, dtype, device)
+    return torch.cat([pix, torch.ones_like(pix[:, :1])], dim=-1)
 
 
 def _transform(T: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
@@ -295,7 +282,7 @@ def _consistency(
     d_ref = depth_ref.reshape(b, h * w)
     valid = d_ref > 0
     X_ref = (pix @ torch.linalg.inv(K_ref).transpose(-1, -2)) * d_ref[..., None]
-    src_T_ref = pose_src @ _inv_rigid(pose_ref)
+    src_T_ref = pose_src @ inverse_pose(pose_ref)
     X_src = _transform(src_T_ref, X_ref)
     valid = valid & (X_src[..., 2] > eps * d_ref)
     uvw = X_src @ K_src.transpose(-1, -2)
@@ -308,7 +295,7 @@ def _consistency(
 
     pix_src = torch.stack([x_src, y_src, torch.ones_like(x_src)], dim=-1)
     X_src2 = (pix_src @ torch.linalg.inv(K_src).transpose(-1, -2)) * d_src[..., None]
-    X_ref2 = _transform(_inv_rigid(src_T_ref), X_src2)
+    X_ref2 = _transform(inverse_pose(src_T_ref), X_src2)
     uvw2 = X_ref2 @ K_ref.transpose(-1, -2)
     z_ref2 = X_ref2[..., 2]
     valid = valid & (z_ref2 > eps * d_ref)
@@ -689,7 +676,7 @@ def _points_of_view(
     flat_keep = keep.reshape(-1)
     pix = _pixel_grid(h, w, depth.dtype, depth.device)[flat_keep]
     X_cam = (pix @ torch.linalg.inv(K).T) * depth.reshape(-1)[flat_keep][:, None]
-    world_T_cam = _inv_rigid(pose)
+    world_T_cam = inverse_pose(pose)
     R, t = world_T_cam[:3, :3], world_T_cam[:3, 3]
     xyz = (X_cam @ R.T + t).cpu().numpy().astype(np.float32)
     colours = np.ascontiguousarray(rgb[keep.cpu().numpy()])
