@@ -35,9 +35,6 @@ API = DOCS / "api.md"
 
 # The pages written with the examples (issue 4); the others have their own owners.
 OWN_PAGES = ["index.md", "quickstart.md", "conventions.md", "api.md", "formats.md", "faq.md"]
-# Pages that other pages link to and that are written separately. Until they land,
-# links to them are reported by test_linked_pages_exist (xfail) instead of failing.
-PENDING_PAGES = {"weights.md", "design.md", "performance.md"}
 
 _FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
 _LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
@@ -269,18 +266,7 @@ def test_relative_links_point_to_existing_files():
         file, _, anchor = target.partition("#")
         dest = (page.parent / file).resolve() if file else page
         if not dest.exists():
-            if dest.parent == DOCS and dest.name in PENDING_PAGES:
-                continue  # reported by test_linked_pages_exist
             broken.append(f"{page.relative_to(ROOT)}: {target} (no such file)")
         elif anchor and dest.suffix == ".md" and anchor not in anchors(dest):
             broken.append(f"{page.relative_to(ROOT)}: {target} (no such heading)")
     assert not broken, "broken links:\n" + "\n".join(broken)
-
-
-@pytest.mark.parametrize("name", sorted(PENDING_PAGES))
-def test_linked_pages_exist(name):
-    linked = any((p.parent / t.partition("#")[0]).resolve() == DOCS / name for p, t in links())
-    if not linked:
-        pytest.skip(f"nothing links to docs/{name}")
-    if not (DOCS / name).exists():
-        pytest.xfail(f"docs/{name} is linked to but not written yet")
