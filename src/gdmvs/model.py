@@ -180,14 +180,7 @@ class GDPoseMVS(nn.Module):
         x = images.reshape(B * V, 3, H, W)
         if (Hp, Wp) != (H, W):
             x = F.pad(x, (0, Wp - W, 0, Hp - H), mode="replicate")
-        if torch.is_grad_enabled():
-            f16, f4 = self.fnet(x)
-        else:
-            # One view at a time gives the same features (instance norm is per image) with
-            # 1/V of the peak memory of the encoder's half-resolution activations.
-            feats = [self.fnet(x[i : i + 1]) for i in range(x.shape[0])]
-            f16 = torch.cat([f[0] for f in feats])
-            f4 = torch.cat([f[1] for f in feats])
+        f16, f4 = self.fnet(x)
         c16, c4 = self.cnet(x.reshape(B, V, 3, Hp, Wp)[:, 0])
 
         with _fp32(images):

@@ -60,7 +60,7 @@ class EpipolarCost:
         B, S, C, h, w = src.shape
         self.shape = (B, S, C, h, w)
         self.levels, self.radius = levels, radius
-        self.ref = ref.reshape(B, 1, C, h * w)
+        self.ref = ref.reshape(B, 1, C, h * w, 1)
         self.pyramid = feature_pyramid(src.reshape(B * S, C, h, w), levels)
         self.offsets = torch.arange(-radius, radius + 1, dtype=torch.float32, device=src.device)
 
@@ -79,21 +79,20 @@ class EpipolarCost:
         N = h * w
         out = []
         for level, feats in enumerate(self.pyramid):
-            hl, wl = feats.shape[-2:]
+            steps = self.offsets.to(origin.dtype) * (2**level)
+            pos = lam.unsqueeze(-1) + steps  # (B, S, N, M)
+            pix = origin.unsqueeze(-2) + pos.unsqueeze(-1) * direction.unsqueeze(-2)
             # Pixel centres at integers: stage pixel u is (u + 0.5) / 2^l - 0.5 at level l,
             # whose align_corners=False coordinate is 2 (u + 0.5) / (2^l W_l) - 1.
-            size = torch.tensor(
-                [wl * 2**level, hl * 2**level], dtype=origin.dtype, device=origin.device
+            hl, wl = feats.shape[-2:]
+            size = torch.tensor([wl * 2**level, hl * 2**level], dtype=pix.dtype, device=pix.device)
+            grid = 2 * (pix + 0.5) / size - 1
+            grid = grid.reshape(B * S, N, -1, 2).to(feats.dtype)
+            sampled = F.grid_sample(
+                feats, grid, mode="bilinear", padding_mode="zeros", align_corners=False
             )
-            for step in self.offsets.tolist():
-                pos = lam + step * 2**level  # (B, S, N)
-                pix = origin + pos.unsqueeze(-1) * direction
-                grid = (2 * (pix + 0.5) / size - 1).reshape(B * S, N, 1, 2).to(feats.dtype)
-                sampled = F.grid_sample(
-                    feats, grid, mode="bilinear", padding_mode="zeros", align_corners=False
-                ).reshape(B, S, C, N)
-                # One sample offset at a time keeps the transient at B S C N floats; a
-                # broadcast product and sum, because as an einsum this contraction becomes a
-                # bmm over N tiny matrices, 30x slower on CPU (measured at 64x80 features).
-                out.append((sampled * self.ref).sum(2) / C)
-        return torch.stack(out, dim=2)
+            sampled = sampled.reshape(B, S, C, N, -1)
+            # A broadcast product and sum: as an einsum this is a bmm over N tiny
+            # matrices, which is 30x slower on CPU (measured at 64x80 features).
+            out.append((sampled * self.ref).sum(2) / C)
+        return torch.cat(out, dim=-1).transpose(-1, -2)
