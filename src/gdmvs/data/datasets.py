@@ -40,7 +40,7 @@ from torch.utils.data import Dataset
 
 from gdmvs.errors import InputError, InputTypeError
 from gdmvs.io import SceneFormatError
-from gdmvs.io.images import crop_with_intrinsics, load_image, resize_with_intrinsics
+from gdmvs.io.images import _as_size, crop_with_intrinsics, load_image, resize_with_intrinsics
 from gdmvs.io.mvsnet import read_cam, read_mvsnet_scene, read_pair
 from gdmvs.io.pfm import read_pfm
 
@@ -108,15 +108,7 @@ class _SceneViews:
 
 
 def _check_size(size: tuple[int, int] | None, arg: str) -> tuple[int, int] | None:
-    if size is None:
-        return None
-    try:
-        h, w = (int(v) for v in size)
-    except (TypeError, ValueError) as exc:
-        raise InputTypeError(arg, "(height, width) integers or None", size) from exc
-    if h <= 0 or w <= 0:
-        raise InputError(arg, "positive (height, width)", str(tuple(size)))
-    return h, w
+    return None if size is None else _as_size(size, arg)
 
 
 class MVSDataset(Dataset[dict[str, Any]]):
