@@ -251,9 +251,7 @@ def _make_dataset(cfg: TrainConfig) -> torch.utils.data.Dataset[dict[str, Tensor
         return datasets.BlendedMVSDataset(cfg.data, num_views=cfg.num_views)
     if cfg.dataset == "mvsnet":
         return datasets.MVSDataset(cfg.data, num_views=cfg.num_views)
-    raise ValueError(
-        f"dataset: expected synthetic, dtu, blendedmvs or mvsnet, got {cfg.dataset!r}"
-    )
+    raise ValueError(f"dataset: expected synthetic, dtu, blendedmvs or mvsnet, got {cfg.dataset!r}")
 
 
 def _batch_indices(cfg: TrainConfig, n_items: int, step: int, rank: int, world: int) -> list[int]:
@@ -377,14 +375,10 @@ def train(
     total = cfg.epochs * cfg.steps_per_epoch
     stop = min(total, max_steps) if max_steps is not None else total
     heldout: list[Any] = []
-    if dist.main and (cfg.eval_every or cfg.eval_scenes):
+    if dist.main and cfg.eval_scenes:
         from gdmvs.data.synthetic import heldout_scenes
 
-        heldout = (
-            heldout_scenes(cfg.eval_scenes, cfg.height, cfg.width, cfg.num_views)
-            if cfg.eval_scenes
-            else []
-        )
+        heldout = heldout_scenes(cfg.eval_scenes, cfg.height, cfg.width, cfg.num_views)
     fields = [
         "step",
         "epoch",
