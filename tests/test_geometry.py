@@ -141,6 +141,7 @@ def test_depth_from_match_agrees_with_kornia_triangulation():
 )
 def test_round_trips_depth_match_flow(dtype, rtol, span):
     rng = np.random.default_rng(4)
+    checked = 0
     for motion in ["sideways", "forward", "any"]:
         K0, K1, T0, T1 = (x.to(dtype) for x in to_t(*make_rig(rng, motion=motion)))
         pix = torch.as_tensor(random_pixels(rng, 500), dtype=dtype)
@@ -156,8 +157,23 @@ def test_round_trips_depth_match_flow(dtype, rtol, span):
         lam = G.lam_from_depth(depth, lines, K1, -big, big)
         init = G.initial_depth(pix[None], K0[None], K1[None], rel[None], H, W)
         flow = lam - init.lam_mid[0]  # eq. 1: displacement from the initial match
-        d_flow, _ = G.depth_from_lam(init.lam_mid[0] + flow, lines, K1)
-        np.testing.assert_allclose(d_flow[keep].numpy(), depth[keep].numpy(), rtol=rtol)
+
+        # The flow is the signed pixel distance along the line from the initial match to
+        # the true match; both come here from independent projections of 3D points.
+        def projected(d, rel=rel, K0=K0, K1=K1, pix=pix):
+            X = (rel[:3, :3] @ (torch.linalg.inv(K0) @ G._homogeneous(pix).T * d)).T + rel[:3, 3]
+            p = (K1 @ X.T).T
+            return p[:, :2] / p[:, 2:]
+
+        ok = keep & init.valid[0]
+        checked += int(ok.sum())
+        step = projected(depth) - projected(init.depth_src[0])
+        along = (step * lines.direction).sum(-1)
+        np.testing.assert_allclose(along[ok].numpy(), flow[ok].numpy(), rtol=rtol, atol=10 * rtol)
+        np.testing.assert_allclose(
+            step[ok].norm(dim=-1).numpy(), flow[ok].abs().numpy(), rtol=rtol, atol=10 * rtol
+        )
+    assert checked > 50
 
 
 def brute_force_segment(K0, K1, rel, pix):
@@ -367,7 +383,10 @@ def test_lam_from_depth_clamps_points_behind_the_source():
     lines = G.epipolar_lines(pix, K, K, rel, H, W)
     lo, hi = torch.tensor([-100.0], dtype=torch.float64), torch.tensor([100.0], dtype=torch.float64)
     lam = G.lam_from_depth(torch.tensor([1e6], dtype=torch.float64), lines, K, lo, hi)
-    assert torch.isfinite(lam).all() and lo <= lam <= hi
+    # The point is behind the source: it passed the far end of the segment.
+    _, z = G.match_from_depth(torch.tensor([1e6], dtype=torch.float64), lines.ray, lines.t, K)
+    assert float(z) < 0 and float(lines.ray[0, 2]) < 0
+    assert torch.equal(lam, hi)
 
 
 def test_scene_scale_is_equivariant_and_distance_is_eq8():

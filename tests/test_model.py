@@ -177,17 +177,41 @@ def test_inputs_are_not_mutated():
         assert torch.equal(x, c)
 
 
+def randomise_heads(net: GDPoseMVS) -> GDPoseMVS:
+    """Give the zero-initialised update heads weights, as training does."""
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for stage in (net.coarse, net.fine):
+            conv = stage.update.head[-1]
+            conv.weight.copy_(0.05 * torch.randn(conv.weight.shape, generator=g))
+    return net
+
+
+@pytest.mark.parametrize("init", ["midpoint", "search"])
 @pytest.mark.parametrize("s", [1e-3, 1e3])
-def test_scaling_translations_scales_depth(s):
-    net = make().eval()
+def test_scaling_translations_scales_depth(s, init):
+    net = randomise_heads(make(TINY.replace(init=init))).eval()
     images, K, poses = rig(1, 3, 32, 48)
     scaled = poses.clone()
     scaled[..., :3, 3] *= s
     with torch.no_grad():
         d1 = net(images, K, poses).depth
         d2 = net(images, K, scaled).depth
-    rel = ((d2 / s - d1).abs() / d1).median()
-    assert rel < 1e-4
+    rel = (d2 / s - d1).abs() / d1
+    assert float(rel.max()) < 1e-4
+
+
+def test_permuting_the_sources_leaves_the_depth_unchanged():
+    for init in ("midpoint", "search"):
+        net = randomise_heads(make(TINY.replace(init=init))).eval()
+        images, K, poses = rig(1, 4, 32, 48)
+        K = K.clone()
+        K[0, 2, 0, 0] *= 1.1  # the intrinsics travel with their view
+        perm = torch.tensor([0, 3, 1, 2])
+        with torch.no_grad():
+            d1 = net(images, K, poses).depth
+            d2 = net(images[:, perm], K[:, perm], poses[:, perm]).depth
+        torch.testing.assert_close(d2, d1, rtol=1e-4, atol=0)
 
 
 @pytest.mark.parametrize("forward", [0.0, 0.5, -0.5])
@@ -205,14 +229,15 @@ def test_no_nan_for_partial_views_and_forward_motion(forward):
 
 
 def test_bf16_autocast_on_cpu():
-    net = make().eval()
+    net = randomise_heads(make()).eval()
     images, K, poses = rig(1, 3, 32, 48)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         out = net(images, K, poses)
     with torch.no_grad():
         ref = net(images, K, poses)
     assert out.depth.dtype == torch.float32 and torch.isfinite(out.depth).all()
-    assert ((out.depth - ref.depth).abs() / ref.depth).median() < 0.05
+    rel = (out.depth - ref.depth).abs() / ref.depth
+    assert float(rel.quantile(0.99)) < 0.05 and float(rel.median()) < 0.01
 
 
 def test_scale_intrinsics_keeps_pixel_centres():

@@ -402,3 +402,66 @@ def test_bad_arguments_raise_input_error(kwargs: dict) -> None:
     args = {"height": 8, "width": 8, "num_views": 1, **kwargs}
     with pytest.raises(InputError):
         render_scene(0, **args)
+
+
+# ---------------------------------------------------------------- issue 9: data like the world
+
+
+def test_stereo_rig_is_rectified_with_sideways_baselines() -> None:
+    for seed in SEEDS[:3]:
+        s = scene(seed, "stereo")
+        assert s.rig == "stereo"
+        R = s.poses[:, :3, :3].double()
+        assert torch.allclose(R, R[:1].expand_as(R), atol=1e-6)
+        centres = -(R.transpose(1, 2) @ s.poses[:, :3, 3:].double())[..., 0]
+        offsets = (centres[1:] - centres[:1]) @ R[0].T  # in the reference camera's axes
+        assert (offsets[:, 1:].abs() < 1e-5 * offsets[:, :1].abs()).all()
+        assert (offsets[:, 0] > 0).any() and (offsets[:, 0] < 0).any()
+        K = s.K.double()
+        assert torch.allclose(K[:, 1, 1], K[0, 1, 1]) and torch.allclose(K[:, 1, 2], K[0, 1, 2])
+        assert torch.allclose(K[:, 0, 0], K[0, 0, 0])
+        # A visible point keeps its row in every view (rectified).
+        c = consistency(s, 1)
+        rows = torch.arange(H, dtype=torch.float64).repeat_interleave(W)
+        assert float((c["uv"][c["visible"], 1] - rows[c["visible"]]).abs().max()) < 1e-3
+        # Disparities reach a real fraction of the width somewhere in the scenes.
+        cols = torch.arange(W, dtype=torch.float64).repeat(H)
+        disp = c["uv"][c["visible"], 0] - cols[c["visible"]]
+        assert float(disp.abs().max()) > 1.0
+
+
+def test_photo_textures_keep_geometry_and_stay_consistent_across_views() -> None:
+    pytest.importorskip("skimage")
+    for seed in SEEDS[:3]:
+        plain = render_scene(seed, H, W, 3)
+        photo = render_scene(seed, H, W, 3, photo_textures=True)
+        assert torch.equal(plain.depths, photo.depths) and torch.equal(plain.poses, photo.poses)
+        assert not torch.equal(plain.images, photo.images)
+        assert torch.equal(photo.images, render_scene(seed, H, W, 3, photo_textures=True).images)
+        c = consistency(photo, 1)
+        tight = c["visible"] & (c["rel"] < 1e-3)
+        col_src, _ = bilinear(photo.images[1].double(), c["uv"])
+        ref = photo.images[0].double().reshape(3, -1).T
+        assert float((ref[tight] - col_src[tight]).abs().median()) < 0.12, seed
+
+
+def test_augmentation_is_per_view_seeded_and_leaves_geometry() -> None:
+    pytest.importorskip("kornia")
+    plain = SyntheticDataset(4, H, W, 3)
+    aug = SyntheticDataset(4, H, W, 3, augment=True)
+    a, b = plain[2], aug[2]
+    assert torch.equal(a["depths"], b["depths"]) and torch.equal(a["K"], b["K"])
+    assert not torch.equal(a["images"], b["images"])
+    assert torch.equal(b["images"], aug[2]["images"])  # reproducible
+    assert 0.0 <= float(b["images"].min()) and float(b["images"].max()) <= 1.0
+    state = torch.get_rng_state()
+    aug[1]
+    assert torch.equal(state, torch.get_rng_state())  # the global RNG is untouched
+
+
+def test_dataset_draws_rigs_from_the_list() -> None:
+    ds = SyntheticDataset(40, 16, 20, 2, rigs=("ring", "forward", "stereo"))
+    rigs = {ds.rig_of(i) for i in range(40)}
+    assert rigs == {"ring", "forward", "stereo"}
+    with pytest.raises(ValueError, match="rig"):
+        SyntheticDataset(4, 16, 20, 2, rigs=("nope",))

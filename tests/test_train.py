@@ -43,7 +43,7 @@ def fake_output(depth: torch.Tensor) -> ModelOutput:
         depth=depth,
         confidence=torch.ones_like(depth),
         confidence_logits=torch.full_like(depth, 20.0),
-        coarse_depths=[depth[:, 2::4, 2::4]],
+        coarse_depths=[depth[:, ::4, ::4]],  # coarse pixel j is input pixel 4 j
         fine_depths=[depth, depth],
         init_depth=depth,
         scale=torch.ones(1),

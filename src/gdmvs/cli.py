@@ -55,6 +55,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from gdmvs.config import preset
     from gdmvs.train import TrainConfig, train
 
     dataset = "synthetic" if args.data == "synthetic" else args.dataset
@@ -79,6 +80,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         num_workers=args.workers,
         iters=(args.iters[0], args.iters[1]),
+        model=preset(args.preset).replace(init=args.init) if args.init else None,
+        loss=args.loss,
+        weighting=args.weighting,
+        search_weight=args.search_weight,
+        schedule=args.schedule,
+        warmup_steps=args.warmup,
+        init_weights=args.init_weights,
+        rigs=tuple(args.rigs),
+        photo_textures=args.photo_textures,
+        augment=args.augment,
+        gamma=args.gamma,
     )
     train(cfg, resume=args.resume, max_steps=args.max_steps, progress=not args.no_progress)
     return 0
@@ -291,6 +303,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-steps", type=int, help="stop at this step (resume later)")
     s.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.safetensors")
     s.add_argument("--no-progress", action="store_true")
+    s.add_argument(
+        "--init", choices=["midpoint", "search"], help="initialisation (default: the preset's)"
+    )
+    s.add_argument("--loss", default="inverse", choices=["inverse", "log"])
+    s.add_argument("--weighting", default="paper", choices=["paper", "raft"])
+    s.add_argument("--gamma", type=float, default=0.9, help="sequence-loss decay")
+    s.add_argument("--search-weight", type=float, default=0.5)
+    s.add_argument("--schedule", default="step", choices=["step", "cosine"])
+    s.add_argument("--warmup", type=int, default=0, help="linear warm-up steps")
+    s.add_argument("--init-weights", help="start from these weights (matching parameters)")
+    s.add_argument(
+        "--rigs", nargs="+", default=["ring", "forward"], choices=["ring", "forward", "stereo"]
+    )
+    s.add_argument("--photo-textures", action="store_true", help="needs scikit-image")
+    s.add_argument("--augment", action="store_true", help="per-view photometric augmentation")
     s.set_defaults(func=_cmd_train)
 
     _add_scene_commands(sub)

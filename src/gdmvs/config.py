@@ -55,6 +55,17 @@ class ModelConfig:
         use_uncertainty: feed the variance-based uncertainty U_i (eq. 6).
         use_disparity_hidden: keep the per-source disparity hidden state H_i^d (Sec. 3.3).
         use_multiview_attention: run the Multi-view Disparity Attention (Sec. 3.4).
+        init: the coarse stage's starting depth: ``"midpoint"`` of the visible
+            epipolar segment (the paper's, Sec. 3.2) or ``"search"``, a
+            soft-argmax of the 1/16 feature correlation over the whole visible
+            segment (range-free too; docs/design.md).
+        init_samples: ``"search"`` only: the most samples per segment; a
+            segment gets one per feature pixel of its length, up to this.
+        flow_scale: the epipolar flow (eq. 1) enters the networks divided by this.
+        edge_px: positions stay this many stage pixels inside the positive-depth
+            segment, so depths stay finite and positive near the epipole.
+        line_margin: how far, as a fraction of the stage's larger side, a
+            position may leave the source image.
 
     Example:
         >>> cfg = ModelConfig()
@@ -74,8 +85,21 @@ class ModelConfig:
     use_uncertainty: bool = True
     use_disparity_hidden: bool = True
     use_multiview_attention: bool = True
+    init: str = "midpoint"
+    init_samples: int = 128
+    flow_scale: float = 8.0
+    edge_px: float = 1e-2
+    line_margin: float = 0.5
 
     def __post_init__(self) -> None:
+        if self.init not in ("midpoint", "search"):
+            raise InputError("ModelConfig.init", "'midpoint' or 'search'", repr(self.init))
+        if not isinstance(self.init_samples, int) or self.init_samples < 2:
+            raise InputError("ModelConfig.init_samples", "an int >= 2", repr(self.init_samples))
+        for name in ("flow_scale", "edge_px", "line_margin"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or not v > 0:
+                raise InputError(f"ModelConfig.{name}", "a positive number", repr(v))
         for name in ("coarse", "fine"):
             stage = getattr(self, name)
             for f in dataclasses.fields(stage):

@@ -3,10 +3,12 @@
 A RAFT-style residual trunk down to 1/16 and a small top-down path gives
 outputs at 1/16 (coarse stage) and 1/4 (fine stage). The same class serves
 both encoders: instance norm for the matching features, which must be
-comparable across views, and group norm for the reference context (DESIGN.md
-suggests batch norm, as DispMVS; group norm keeps every sample independent of
-its batch, so DistributedDataParallel on CPU gives the gradients of one
-process on the whole batch; SyncBatchNorm exists for CUDA only).
+comparable across views, and group norm for the reference context (the
+original design notes suggest batch norm, as DispMVS; group norm keeps every
+sample independent of its batch, so DistributedDataParallel on CPU gives the
+gradients of one process on the whole batch; SyncBatchNorm exists for CUDA
+only). Output pixel ``j`` at stride ``s`` is centred on input pixel ``s j``
+(docs/design.md, "Pixel centres of the feature maps").
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from typing import Literal
 
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from gdmvs.sampling import stride_upsample
 
 __all__ = ["Encoder", "ResidualBlock"]
 
@@ -97,8 +101,8 @@ class Encoder(nn.Module):
         x = self.stem(2 * image - 1)
         x4 = self.layer4(self.layer2(x))
         x16 = self.layer16(self.layer8(x4))
-        up = F.interpolate(
-            self.top_down(x16), size=x4.shape[-2:], mode="bilinear", align_corners=False
-        )
+        # Pixel j at stride s sits on input pixel s j (docs/design.md), so the
+        # top-down path resamples with that convention, not align_corners=False's.
+        up = stride_upsample(self.top_down(x16), 4, size=x4.shape[-2:])
         fine = self.head4(F.relu(self.lateral4(x4) + up))
         return self.head16(x16), fine

@@ -47,8 +47,11 @@ __all__ = [
     "relative_pose",
     "relative_pose_distance",
     "scene_scale",
+    "stride_intrinsics",
+    "transform_points",
     "unproject",
     "vanishing_points",
+    "world_to_camera",
 ]
 
 
@@ -121,7 +124,7 @@ def scene_scale(cam_T_world: Tensor) -> Tensor:
     """Scene scale from the poses alone: the mean reference-source baseline.
 
     Dividing every translation by this scale makes the geometry (and the
-    network's input) independent of the unit of the poses (DESIGN.md 3.2).
+    network's input) independent of the unit of the poses (docs/design.md).
 
     Args:
         cam_T_world: ``(*, V, 4, 4)`` poses, view 0 the reference, ``V >= 2``.
@@ -189,6 +192,84 @@ def pixel_grid(
         indexing="ij",
     )
     return torch.stack([u, v], dim=-1).reshape(-1, 2)
+
+
+def transform_points(T: Tensor, points: Tensor) -> Tensor:
+    """Apply rigid transforms to points.
+
+    Args:
+        T: ``(*, 4, 4)``.
+        points: ``(*, N, 3)``.
+
+    Returns:
+        ``(*, N, 3)``: ``R x + t``.
+
+    Example:
+        >>> T = torch.eye(4); T[0, 3] = 1.0
+        >>> transform_points(T, torch.zeros(1, 3))
+        tensor([[1., 0., 0.]])
+    """
+    return _apply(T[..., :3, :3], points) + T[..., None, :3, 3]
+
+
+def world_to_camera(camera_to_world: Tensor, axes: str = "opencv") -> Tensor:
+    """World-to-camera poses in gdmvs's convention from camera-to-world ones.
+
+    gdmvs wants world-to-camera matrices with OpenCV camera axes (x right, y
+    down, z forward). Many tools store the inverse, camera-to-world, and
+    OpenGL, Blender and NeRF-style data also use OpenGL camera axes (x right,
+    y up, z backward). The two cannot be told apart from the matrices
+    (docs/faq.md), so say which you have.
+
+    Args:
+        camera_to_world: ``(*, 4, 4)`` or ``(*, 3, 4)``.
+        axes: ``"opencv"`` or ``"opengl"`` (also Blender's camera axes).
+
+    Returns:
+        ``(*, 4, 4)`` world-to-camera poses with OpenCV axes.
+
+    Example:
+        >>> c2w = torch.eye(4); c2w[2, 3] = -3.0  # OpenGL camera at z = -3, looking down -z
+        >>> world_to_camera(c2w, "opengl")[:3, 3]
+        tensor([ 0.,  0., -3.])
+    """
+    if axes not in ("opencv", "opengl"):
+        raise ValueError(f"axes: expected 'opencv' or 'opengl', got {axes!r}")
+    T = camera_to_world
+    if T.shape[-2:] == (3, 4):
+        bottom = torch.zeros(*T.shape[:-2], 1, 4, dtype=T.dtype, device=T.device)
+        bottom[..., 0, 3] = 1.0
+        T = torch.cat([T, bottom], dim=-2)
+    if axes == "opengl":
+        flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=T.dtype, device=T.device))
+        T = T @ flip
+    return inverse_pose(T)
+
+
+def stride_intrinsics(K: Tensor, stride: int) -> Tensor:
+    """Intrinsics of a feature map whose pixel ``j`` sits on input pixel ``stride * j``.
+
+    This is where a stack of odd-kernel convolutions with stride 2 and "same"
+    padding (``k = 2p + 1``) puts its outputs: each halving centres output
+    ``j`` on input ``2 j``, so after ``log2(stride)`` of them output ``j`` is
+    centred on input ``stride * j`` (docs/design.md, "Pixel centres of the
+    feature maps"). The matching transform is ``u' = u / stride``.
+
+    Args:
+        K: ``(*, 3, 3)`` intrinsics of the input image.
+        stride: the feature map's stride (4 or 16 in the network).
+
+    Returns:
+        ``(*, 3, 3)``.
+
+    Example:
+        >>> stride_intrinsics(torch.tensor([[8.0, 0, 8.0], [0, 8, 4.0], [0, 0, 1]]), 4)
+        tensor([[2., 0., 2.],
+                [0., 2., 1.],
+                [0., 0., 1.]])
+    """
+    S = torch.diag(torch.tensor([1.0 / stride, 1.0 / stride, 1.0], dtype=K.dtype, device=K.device))
+    return S @ K
 
 
 def _homogeneous(pix: Tensor) -> Tensor:
@@ -600,7 +681,7 @@ class InitialDepth(NamedTuple):
 def initial_depth(
     pix_ref: Tensor, K_ref: Tensor, K_src: Tensor, src_T_ref: Tensor, height: int, width: int
 ) -> InitialDepth:
-    """Depth-range-free initial depth (Sec. 3.2, DESIGN.md 3.3).
+    """Depth-range-free initial depth (Sec. 3.2, docs/design.md).
 
     For each reference pixel and source, the segment of the epipolar line
     where ``d_ref > 0`` and ``d_src > 0`` is intersected with the source

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
@@ -14,13 +15,18 @@ from gdmvs.attention import MultiViewDisparityAttention
 from gdmvs.config import ModelConfig, StageConfig
 from gdmvs.encoders import Encoder
 from gdmvs.refine import DisparityEncoder, UpdateBlock, convex_upsample, masked_softmax, uncertainty
-from gdmvs.sampling import EpipolarCost
+from gdmvs.sampling import EpipolarCost, epipolar_search, stride_upsample
 
-__all__ = ["GDPoseMVS", "ModelOutput", "scale_intrinsics"]
-
-# Positions are kept this many stage pixels inside the positive-depth segment,
-# so depths stay finite and positive near the epipole and the vanishing point.
-_EDGE_PX = 1e-2
+__all__ = [
+    "GDPoseMVS",
+    "InitSearch",
+    "ModelOutput",
+    "fuse_sources",
+    "pose_features",
+    "pose_static",
+    "scale_intrinsics",
+    "search_initial_depth",
+]
 
 
 def scale_intrinsics(K: Tensor, factor: float) -> Tensor:
@@ -57,10 +63,14 @@ class ModelOutput:
         depth: ``(B, H, W)`` final depth.
         confidence: ``(B, H, W)`` in [0, 1].
         confidence_logits: ``(B, H, W)`` before the sigmoid (for training).
-        coarse_depths: per coarse iteration, ``(B, H/4, W/4)`` (padded size / 4).
+        coarse_depths: per coarse iteration, ``(B, ceil(H/4), ceil(W/4))``;
+            pixel ``j`` is input pixel ``4 j``.
         fine_depths: per fine iteration, ``(B, H, W)``.
-        init_depth: ``(B, H/16, W/16)`` the range-free initial depth D_0.
+        init_depth: ``(B, ceil(H/16), ceil(W/16))`` the range-free initial
+            depth D_0; pixel ``j`` is input pixel ``16 j``.
         scale: ``(B,)`` the scene scale the network ran in.
+        search: with ``init="search"``, the correlations and the depths they
+            were taken at (for the training loss); else ``None``.
     """
 
     depth: Tensor
@@ -70,6 +80,24 @@ class ModelOutput:
     fine_depths: list[Tensor]
     init_depth: Tensor
     scale: Tensor
+    search: InitSearch | None = None
+
+
+@dataclass
+class InitSearch:
+    """What the global search of ``init="search"`` looked at, at 1/16 resolution.
+
+    Attributes:
+        logits: ``(B, S, N, M)`` correlation logits along each segment.
+        depth: ``(B, S, N, M)`` reference depth of each sample, in the input's unit.
+        valid: ``(B, S, N)`` the segment is visible in that source.
+        size: ``(h, w)`` the 1/16 grid, ``N = h w`` (the input padded to a multiple of 16).
+    """
+
+    logits: Tensor
+    depth: Tensor
+    valid: Tensor
+    size: tuple[int, int]
 
 
 @dataclass
@@ -88,6 +116,137 @@ class _Stage:
 
 def _fp32(x: Tensor) -> AbstractContextManager[None]:
     return torch.autocast(x.device.type, enabled=False)
+
+
+def fuse_sources(
+    lam: Tensor, st: _Stage, logit: Tensor, prev: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Fuse per-source matches into one reference depth (Sec. 3.5).
+
+    Each source's position is turned into a reference depth; the sources are
+    combined by a softmax of the fusion logits over the sources that see the
+    pixel, as a weighted mean of inverse depth. A pixel no source sees keeps
+    ``prev``.
+
+    Args:
+        lam: ``(B, S, N)`` positions along the epipolar lines, inside the segments.
+        st: the stage's geometry.
+        logit: ``(B, S, N)`` fusion logits.
+        prev: ``(B, N)`` the previous depth.
+
+    Returns:
+        ``(depth, inv, weight, seen)``: ``(B, N)`` fused depth and its inverse,
+        ``(B, S, N)`` the fusion weights and ``(B, N)`` bool, seen by a source.
+    """
+    d_src, _ = G.depth_from_lam(lam, st.lines, st.K_src)
+    ok = st.valid & (d_src > 0) & torch.isfinite(d_src)
+    d_src = torch.where(ok, d_src, prev.unsqueeze(1).expand_as(d_src))
+    weight = masked_softmax(logit, ok, dim=1)
+    inv = (weight / d_src).sum(1)
+    seen = ok.any(1)
+    inv = torch.where(seen, inv, 1.0 / prev)
+    return 1.0 / inv, inv, weight, seen
+
+
+def pose_static(ref_T_src: Tensor, N: int) -> Tensor:
+    """Per source: pose distance (eq. 8) and angle between optical axes, ``(B, S, N, 2)``."""
+    src_T_ref = G.inverse_pose(ref_T_src)
+    dist = G.relative_pose_distance(src_T_ref)
+    # The source's optical axis in reference axes is the third column of R_ref_src.
+    cos = ref_T_src[..., 2, 2].clamp(-1, 1)
+    angle = torch.arccos(cos)
+    return torch.stack([dist, angle], dim=-1)[:, :, None].expand(-1, -1, N, -1)
+
+
+def pose_features(
+    st: _Stage, depth: Tensor, lam: Tensor, ref_T_src: Tensor, static: Tensor
+) -> Tensor:
+    """The 3D pose embedding's input per pixel and source (Sec. 3.4), ``(B, S, N, 14)``.
+
+    Args:
+        st: the stage's geometry.
+        depth: ``(B, N)`` current reference depth (scene-scale units).
+        lam: ``(B, S, N)`` current positions.
+        ref_T_src: ``(B, S, 4, 4)`` source-to-reference transforms.
+        static: ``(B, S, N, 2)`` from :func:`pose_static`.
+
+    Returns:
+        Pose distance and axis angle, the match in normalised source
+        coordinates, clamped reference and source inverse depths, and the two
+        unit rays to the 3D point.
+    """
+    h, w = st.size
+    match = st.lines.origin + lam.unsqueeze(-1) * st.lines.direction
+    size = torch.tensor([w, h], dtype=match.dtype, device=match.device)
+    match_n = (2 * (match + 0.5) / size - 1).clamp(-2, 2)
+    d_ref = depth[:, None].expand_as(lam)
+    _, d_src = G.match_from_depth(d_ref, st.lines.ray, st.lines.t, st.K_src)
+    inv_r = (1.0 / d_ref).clamp(0, 100)
+    inv_s = (1.0 / d_src.clamp_min(1e-2)).clamp(0, 100)
+    r0, ri = G.point_rays(st.pix.expand(*lam.shape, 2), d_ref, st.K_ref, ref_T_src)
+    return torch.cat([static, match_n, inv_r[..., None], inv_s[..., None], r0, ri], dim=-1)
+
+
+def search_initial_depth(
+    ref: Tensor,
+    src: Tensor,
+    init: G.InitialDepth,
+    K_src: Tensor,
+    max_samples: int,
+    temperature: Tensor,
+    window: int = 2,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Range-free global initialisation: soft-argmax of the correlation along each segment.
+
+    For each reference pixel and source, ``M`` samples (one per feature pixel
+    of the visible segment, at most ``max_samples``) are correlated with the
+    reference feature; the position is the soft-argmax over the ``2 window + 1``
+    samples around the best one, its depth comes from the geometry, and the
+    sources are fused as the midpoint initialisation fuses them. Pixels
+    whose segment is empty keep the midpoint's depth.
+
+    Args:
+        ref: ``(B, C, h, w)`` reference features at 1/16.
+        src: ``(B, S, C, h, w)`` source features.
+        init: the midpoint initialisation (its segments and fallback depth).
+        K_src: ``(B, S, 3, 3)`` source intrinsics at this stage.
+        max_samples: the most samples per segment.
+        temperature: scalar tensor multiplying the correlations.
+        window: half-width of the soft-argmax window.
+
+    Returns:
+        ``(depth, logits, sample_depth)``: ``(B, N)`` fused depth, ``(B, S, N, M)``
+        logits and ``(B, S, N, M)`` reference depth of every sample.
+    """
+    length = (init.lam_hi - init.lam_lo).masked_fill(~init.valid, 0)
+    M = int(min(max_samples, max(2, math.ceil(float(length.max()) if length.numel() else 0) + 1)))
+    corr, lam = epipolar_search(
+        ref, src, init.lines.origin, init.lines.direction, init.lam_lo, init.lam_hi, M
+    )
+    logits = corr * temperature
+    best = logits.argmax(-1, keepdim=True)
+    idx = torch.arange(M, device=logits.device)
+    near = (idx - best).abs() <= window
+    w = torch.softmax(logits.masked_fill(~near, float("-inf")), dim=-1)
+    lam_star = (w * lam).sum(-1)
+    lines = init.lines._replace(
+        origin=init.lines.origin.unsqueeze(-2),
+        direction=init.lines.direction.unsqueeze(-2),
+        ray=init.lines.ray.unsqueeze(-2),
+        t=init.lines.t.unsqueeze(-2),
+    )
+    d_samples, _ = G.depth_from_match(
+        lines.origin + lam.unsqueeze(-1) * lines.direction,
+        lines.ray,
+        lines.t,
+        K_src[..., None, :, :],
+    )
+    d_src, z_src = G.depth_from_lam(lam_star, init.lines, K_src)
+    ok = init.valid & (d_src > 0) & (z_src > 0) & torch.isfinite(d_src)
+    d_src = torch.where(ok, d_src, torch.ones_like(d_src))
+    fused = G.fuse_inverse_depth(d_src, ok.to(d_src.dtype), dim=-2)
+    fused = torch.where(ok.any(-2), fused, init.depth)
+    return fused, logits, d_samples
 
 
 class _StageNet(nn.Module):
@@ -110,8 +269,8 @@ class GDPoseMVS(nn.Module):
 
     The forward reads top to bottom: scale normalisation, features, then per
     stage the range-free initialisation (coarse) or the previous stage's depth
-    (fine) and ``for k in range(iters)``: cost, encode, attend, update, fuse,
-    upsample.
+    (fine) and ``for k in range(iters)``: positions, cost, encode, attend,
+    update, fuse, upsample (docs/design.md).
 
     Args:
         config: sizes and component flags; defaults to ``ModelConfig()``.
@@ -138,6 +297,10 @@ class GDPoseMVS(nn.Module):
         )
         self.coarse = _StageNet(c, cfg, last=False)
         self.fine = _StageNet(f, cfg, last=True)
+        # Log of the correlation temperature of the global search (init="search").
+        self.search_log_temp = (
+            nn.Parameter(torch.tensor(math.log(10.0))) if cfg.init == "search" else None
+        )
 
     def forward(
         self,
@@ -165,7 +328,7 @@ class GDPoseMVS(nn.Module):
         n_c, n_f = iters if iters is not None else (cfg.coarse.iters, cfg.fine.iters)
         every = self.training if return_all is None else return_all
 
-        # Scale normalisation (DESIGN.md 3.2): the network runs in units of the mean baseline.
+        # Scale normalisation (docs/design.md): the network runs in units of the mean baseline.
         with _fp32(images):
             poses = poses.float()
             scale = G.scene_scale(poses).clamp_min(torch.finfo(torch.float32).tiny)
@@ -187,6 +350,19 @@ class GDPoseMVS(nn.Module):
             st_c = self._geometry(K, src_T_ref, 16, Hp // 16, Wp // 16)
             init = G.initial_depth(st_c.pix, st_c.K_ref, st_c.K_src, src_T_ref, *st_c.size)
             depth0 = init.depth  # (B, N)
+            search = None
+            if self.search_log_temp is not None:
+                f = f16.float().reshape(B, V, *f16.shape[1:])
+                depth0, logits, d_samples = search_initial_depth(
+                    f[:, 0],
+                    f[:, 1:],
+                    init,
+                    st_c.K_src,
+                    cfg.init_samples,
+                    self.search_log_temp.exp(),
+                )
+                s = scale[:, None, None, None]
+                search = InitSearch(logits, d_samples * s, init.valid, st_c.size)
 
         coarse_up, _, _ = self._stage(
             self.coarse, cfg.coarse, st_c, f16, c16, depth0, ref_T_src, n_c, every
@@ -198,35 +374,33 @@ class GDPoseMVS(nn.Module):
             self.fine, cfg.fine, st_f, f4, c4, depth_c, ref_T_src, n_f, every
         )
         conf = self.fine.update.confidence(fine_hidden)
-        conf = (
-            convex_upsample(conf, mask, 4)
-            if mask is not None
-            else F.interpolate(conf, scale_factor=4.0)
-        )
+        conf = convex_upsample(conf, mask, 4) if mask is not None else stride_upsample(conf, 4)
         conf_logits = conf[:, 0, :H, :W].float()
         s = scale[:, None, None]
         fine = [d[:, :H, :W] * s for d in fine_up]
+        h4, w4, h16, w16 = -(-H // 4), -(-W // 4), -(-H // 16), -(-W // 16)
         return ModelOutput(
             depth=fine[-1],
             confidence=torch.sigmoid(conf_logits),
             confidence_logits=conf_logits,
-            coarse_depths=[d * s for d in coarse_up],
+            coarse_depths=[d[:, :h4, :w4] * s for d in coarse_up],
             fine_depths=fine,
-            init_depth=depth0.reshape(B, *st_c.size) * s,
+            init_depth=(depth0.reshape(B, *st_c.size) * s)[:, :h16, :w16],
             scale=scale,
+            search=search,
         )
 
-    @staticmethod
-    def _geometry(K: Tensor, src_T_ref: Tensor, factor: int, h: int, w: int) -> _Stage:
-        Ks = scale_intrinsics(K, 1.0 / factor)
+    def _geometry(self, K: Tensor, src_T_ref: Tensor, stride: int, h: int, w: int) -> _Stage:
+        cfg = self.config
+        Ks = G.stride_intrinsics(K, stride)
         K_ref, K_src = Ks[:, :1], Ks[:, 1:]
         pix = G.pixel_grid(h, w, torch.float32, K.device)[None, None]
         lines = G.epipolar_lines(pix, K_ref, K_src, src_T_ref, h, w)
         lam_in, lam_out = G.clip_line_to_image(
-            lines.origin, lines.direction, h, w, margin=0.5 * max(h, w)
+            lines.origin, lines.direction, h, w, margin=cfg.line_margin * max(h, w)
         )
-        lo = torch.maximum(lines.lam_min + _EDGE_PX, lam_in)
-        hi = torch.minimum(lines.lam_max - _EDGE_PX, lam_out)
+        lo = torch.maximum(lines.lam_min + cfg.edge_px, lam_in)
+        hi = torch.minimum(lines.lam_max - cfg.edge_px, lam_out)
         valid = lines.valid & (hi > lo)
         zero = torch.zeros_like(lo)
         lo, hi = torch.where(valid, lo, zero), torch.where(valid, hi, zero)
@@ -258,34 +432,31 @@ class GDPoseMVS(nn.Module):
             if self.config.use_disparity_hidden
             else None
         )
-        valid = st.valid
-        validf = valid.to(feats.dtype).reshape(B * S, 1, h, w)
+        dtype = feats.dtype
+        validf = st.valid.to(dtype).reshape(B * S, 1, h, w)
         with _fp32(feats):
             lam0 = G.lam_from_depth(depth[:, None], st.lines, st.K_src, st.lam_lo, st.lam_hi)
-        pose_static = self._pose_static(ref_T_src, N) if self.config.use_pose_embedding else None
+        static = pose_static(ref_T_src, N) if self.config.use_pose_embedding else None
 
         outputs: list[Tensor] = []
         mask: Tensor | None = None
         fused_h = torch.tanh(hid)
         for k in range(iters):
+            # Positions and cost (float32 geometry).
             with _fp32(feats):
-                lam = G.lam_from_depth(
-                    depth.detach()[:, None], st.lines, st.K_src, st.lam_lo, st.lam_hi
-                )
+                d = depth.detach()
+                lam = G.lam_from_depth(d[:, None], st.lines, st.K_src, st.lam_lo, st.lam_hi)
                 flow = lam - lam0  # eq. 1
                 corr = cost(st.lines.origin, st.lines.direction, lam)  # (B, S, LM, N)
-                pose = (
-                    self._pose_dynamic(st, depth.detach(), lam, ref_T_src, pose_static)
-                    if pose_static is not None
-                    else None
-                )
+                pose = pose_features(st, d, lam, ref_T_src, static) if static is not None else None
+            # Encode, attend, update.
             unc = uncertainty(corr, sc.levels) if self.config.use_uncertainty else None
             flow_in = torch.cat(
-                [(flow / 8).reshape(B * S, 1, h, w).to(validf.dtype), validf], dim=1
+                [(flow / self.config.flow_scale).reshape(B * S, 1, h, w).to(dtype), validf], dim=1
             )
             disp, disp_hidden = net.encoder(
-                corr.reshape(B * S, -1, h, w).to(validf.dtype),
-                unc.reshape(B * S, -1, h, w).to(validf.dtype) if unc is not None else None,
+                corr.reshape(B * S, -1, h, w).to(dtype),
+                unc.reshape(B * S, -1, h, w).to(dtype) if unc is not None else None,
                 flow_in,
                 disp_hidden,
             )
@@ -294,20 +465,14 @@ class GDPoseMVS(nn.Module):
                 tokens = net.mda(tokens, (h, w), pose)
                 disp = tokens.transpose(-1, -2).reshape(B * S, -1, h, w)
             hidden, delta, logit = net.update(hidden, disp, context, flow_in)
-
+            # Fuse the sources (float32), then upsample.
             with _fp32(feats):
                 lam_new = torch.minimum(
                     torch.maximum(lam + delta.float().reshape(B, S, N), st.lam_lo), st.lam_hi
                 )
-                d_src, _ = G.depth_from_lam(lam_new, st.lines, st.K_src)
-                ok = valid & (d_src > 0) & torch.isfinite(d_src)
-                prev = depth.unsqueeze(1).expand_as(d_src)
-                d_src = torch.where(ok, d_src, prev)
-                weight = masked_softmax(logit.float().reshape(B, S, N), ok, dim=1)
-                inv = (weight / d_src).sum(1)
-                seen = ok.any(1)
-                inv = torch.where(seen, inv, 1.0 / depth)
-                depth = 1.0 / inv
+                depth, inv, weight, seen = fuse_sources(
+                    lam_new, st, logit.float().reshape(B, S, N), depth
+                )
             wh = weight.to(hidden.dtype).reshape(B, S, 1, h, w)
             fused_h = (wh * hidden.reshape(B, S, -1, h, w)).sum(1)
             fused_h = torch.where(
@@ -318,32 +483,6 @@ class GDPoseMVS(nn.Module):
                 up = convex_upsample(inv.reshape(B, 1, h, w), mask.float(), 4)
                 outputs.append(1.0 / up[:, 0])
         if iters == 0:
-            up = F.interpolate(1.0 / depth.reshape(B, 1, h, w), scale_factor=4.0, mode="bilinear")
+            up = stride_upsample(1.0 / depth.reshape(B, 1, h, w).float(), 4)
             outputs.append(1.0 / up[:, 0])
         return outputs, fused_h, mask
-
-    @staticmethod
-    def _pose_static(ref_T_src: Tensor, N: int) -> Tensor:
-        """Per source: pose distance (eq. 8) and angle between optical axes, ``(B, S, N, 2)``."""
-        src_T_ref = G.inverse_pose(ref_T_src)
-        dist = G.relative_pose_distance(src_T_ref)
-        # The source's optical axis in reference axes is the third column of R_ref_src.
-        cos = ref_T_src[..., 2, 2].clamp(-1, 1)
-        angle = torch.arccos(cos)
-        return torch.stack([dist, angle], dim=-1)[:, :, None].expand(-1, -1, N, -1)
-
-    @staticmethod
-    def _pose_dynamic(
-        st: _Stage, depth: Tensor, lam: Tensor, ref_T_src: Tensor, static: Tensor
-    ) -> Tensor:
-        """Per pixel and source: match, inverse depths and unit rays, ``(B, S, N, 12)``."""
-        h, w = st.size
-        match = st.lines.origin + lam.unsqueeze(-1) * st.lines.direction
-        size = torch.tensor([w, h], dtype=match.dtype, device=match.device)
-        match_n = (2 * (match + 0.5) / size - 1).clamp(-2, 2)
-        d_ref = depth[:, None].expand_as(lam)
-        _, d_src = G.match_from_depth(d_ref, st.lines.ray, st.lines.t, st.K_src)
-        inv_r = (1.0 / d_ref).clamp(0, 100)
-        inv_s = (1.0 / d_src.clamp_min(1e-2)).clamp(0, 100)
-        r0, ri = G.point_rays(st.pix.expand(*lam.shape, 2), d_ref, st.K_ref, ref_T_src)
-        return torch.cat([static, match_n, inv_r[..., None], inv_s[..., None], r0, ri], dim=-1)

@@ -170,6 +170,12 @@ class UpdateBlock(nn.Module):
         self.head = nn.Sequential(
             nn.Conv2d(hd, hd, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(hd, 2, 3, padding=1)
         )
+        # Zero-initialised: the first updates move nothing and fuse the sources
+        # evenly, so training starts from the initialisation rather than from noise.
+        last = self.head[-1]
+        assert isinstance(last, nn.Conv2d) and last.bias is not None
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
         self.mask = nn.Sequential(
             nn.Conv2d(hd, 2 * hd, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * hd, 9 * 16, 1)
         )

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["EpipolarCost", "feature_pyramid"]
+__all__ = ["EpipolarCost", "epipolar_search", "feature_pyramid", "stride_upsample"]
 
 
 def feature_pyramid(features: Tensor, levels: int) -> list[Tensor]:
@@ -73,7 +73,7 @@ class EpipolarCost:
             lam: ``(B, S, N)`` current positions along the lines.
 
         Returns:
-            ``(B, S, L * M, N)`` costs, level-major.
+            ``(B, S, L * M, N)`` float32 costs, level-major.
         """
         B, S, C, h, w = self.shape
         N = h * w
@@ -87,12 +87,104 @@ class EpipolarCost:
             hl, wl = feats.shape[-2:]
             size = torch.tensor([wl * 2**level, hl * 2**level], dtype=pix.dtype, device=pix.device)
             grid = 2 * (pix + 0.5) / size - 1
-            grid = grid.reshape(B * S, N, -1, 2).to(feats.dtype)
+            # Positions stay float32 (bf16 would move them by up to a pixel), so the
+            # features are sampled, and the cost computed, in float32.
+            grid = grid.reshape(B * S, N, -1, 2).float()
             sampled = F.grid_sample(
-                feats, grid, mode="bilinear", padding_mode="zeros", align_corners=False
+                feats.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
             )
             sampled = sampled.reshape(B, S, C, N, -1)
             # A broadcast product and sum: as an einsum this is a bmm over N tiny
             # matrices, which is 30x slower on CPU (measured at 64x80 features).
-            out.append((sampled * self.ref).sum(2) / C)
+            out.append((sampled * self.ref.float()).sum(2) / C)
         return torch.cat(out, dim=-1).transpose(-1, -2)
+
+
+def stride_upsample(x: Tensor, factor: int, size: tuple[int, int] | None = None) -> Tensor:
+    """Bilinear upsampling for maps whose pixel ``j`` sits on output pixel ``factor * j``.
+
+    The convention of the network's feature maps (docs/design.md, "Pixel
+    centres of the feature maps"): output pixel ``p`` reads input coordinate
+    ``p / factor``; outputs past the last input pixel read the border.
+    ``F.interpolate(align_corners=False)`` instead assumes pixel ``j`` covers
+    ``[f j, f (j + 1))`` and would shift the result by ``(f - 1) / 2`` pixels.
+
+    Args:
+        x: ``(B, C, h, w)``.
+        factor: integer upsampling factor f.
+        size: output ``(H, W)``; default ``(f h, f w)``.
+
+    Returns:
+        ``(B, C, H, W)``.
+
+    Example:
+        >>> stride_upsample(torch.tensor([[[[0.0, 4.0]]]]), 4)[0, 0, 0]
+        tensor([0., 1., 2., 3., 4., 4., 4., 4.])
+    """
+    B, _, h, w = x.shape
+    H, W = size if size is not None else (factor * h, factor * w)
+    ys = torch.arange(H, dtype=torch.float32, device=x.device) / factor
+    xs = torch.arange(W, dtype=torch.float32, device=x.device) / factor
+    gy = (2 * ys + 1) / h - 1
+    gx = (2 * xs + 1) / w - 1
+    grid = torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1)
+    grid = grid[None].expand(B, H, W, 2)
+    out = F.grid_sample(
+        x.float(), grid, mode="bilinear", padding_mode="border", align_corners=False
+    )
+    return out.to(x.dtype)
+
+
+def epipolar_search(
+    ref: Tensor,
+    src: Tensor,
+    origin: Tensor,
+    direction: Tensor,
+    lam_lo: Tensor,
+    lam_hi: Tensor,
+    samples: int,
+) -> tuple[Tensor, Tensor]:
+    """Correlate each reference feature with samples spread over its whole epipolar segment.
+
+    The range-free global search of ``ModelConfig(init="search")``
+    (docs/design.md): the segment ``[lam_lo, lam_hi]`` comes from the cameras
+    alone, so no depth range is involved, and positions are in pixels, so the
+    result is unchanged when every translation is scaled.
+
+    Args:
+        ref: ``(B, C, h, w)`` reference features.
+        src: ``(B, S, C, h, w)`` source features.
+        origin: ``(B, S, N, 2)`` line origins in feature pixels, ``N = h w``.
+        direction: ``(B, S, N, 2)`` unit directions.
+        lam_lo: ``(B, S, N)`` start of each segment.
+        lam_hi: ``(B, S, N)`` end of each segment (``>= lam_lo``).
+        samples: ``M >= 2`` positions per segment, ends included.
+
+    Returns:
+        ``(corr, lam)``: ``(B, S, N, M)`` correlations (dot product over ``C``)
+        and the ``(B, S, N, M)`` positions they were taken at.
+
+    Example:
+        >>> ref = torch.rand(1, 4, 2, 8); src = ref[:, None]
+        >>> o = torch.zeros(1, 1, 16, 2); d = torch.tensor([1.0, 0.0]).expand(1, 1, 16, 2)
+        >>> lo, hi = torch.zeros(1, 1, 16), torch.full((1, 1, 16), 7.0)
+        >>> corr, lam = epipolar_search(ref, src, o, d, lo, hi, 8)
+        >>> tuple(corr.shape), lam[0, 0, 0].tolist()
+        ((1, 1, 16, 8), [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0])
+    """
+    B, S, C, h, w = src.shape
+    N = h * w
+    t = torch.linspace(0.0, 1.0, samples, dtype=torch.float32, device=src.device)
+    lam = lam_lo.float().unsqueeze(-1) + (lam_hi - lam_lo).float().unsqueeze(-1) * t  # (B,S,N,M)
+    pix = origin.float().unsqueeze(-2) + lam.unsqueeze(-1) * direction.float().unsqueeze(-2)
+    size = torch.tensor([w, h], dtype=torch.float32, device=src.device)
+    grid = (2 * (pix + 0.5) / size - 1).reshape(B * S, N, samples, 2)
+    sampled = F.grid_sample(
+        src.reshape(B * S, C, h, w).float(),
+        grid,
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=False,
+    ).reshape(B, S, C, N, samples)
+    corr = (sampled * ref.float().reshape(B, 1, C, N, 1)).sum(2) / C
+    return corr, lam

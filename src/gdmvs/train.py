@@ -26,6 +26,7 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from gdmvs.config import ModelConfig, preset
+from gdmvs.errors import InputError
 from gdmvs.model import GDPoseMVS, ModelOutput
 from gdmvs.weights import load_model, save_model, write_safetensors
 
@@ -68,6 +69,20 @@ class TrainConfig:
         num_workers: DataLoader worker processes rendering or reading samples.
         iters: ``(coarse, fine)`` iterations during training.
         model: an explicit model configuration (overrides ``preset``).
+        loss: ``"inverse"`` (the paper's L1 on normalised inverse depth,
+            clipped to [-1, 2]) or ``"log"`` (``|log d - log gt|``).
+        weighting: ``"paper"`` (iteration ``k`` of each stage weighs
+            ``gamma^k``) or ``"raft"`` (the last of all iterations weighs 1,
+            each earlier one ``gamma`` times the next).
+        search_weight: weight of the global-search term (``init="search"`` only).
+        schedule: ``"step"`` (halve every ``lr_halve_every`` epochs) or
+            ``"cosine"`` (linear warm-up, then cosine decay to 0).
+        warmup_steps: linear warm-up steps of either schedule.
+        init_weights: start from this weights file (every parameter whose name
+            and shape match; the rest keep their initialisation).
+        rigs: the synthetic rigs to draw from (see ``gdmvs.data.synthetic``).
+        photo_textures: also texture synthetic surfaces with photographs.
+        augment: per-view photometric augmentation of synthetic samples.
     """
 
     out: str = "runs/train"
@@ -95,6 +110,27 @@ class TrainConfig:
     num_workers: int = 0
     iters: tuple[int, int] = (8, 2)
     model: ModelConfig | None = None
+    loss: str = "inverse"
+    weighting: str = "paper"
+    search_weight: float = 0.5
+    schedule: str = "step"
+    warmup_steps: int = 0
+    init_weights: str | None = None
+    rigs: tuple[str, ...] = ("ring", "forward")
+    photo_textures: bool = False
+    augment: bool = False
+
+    def __post_init__(self) -> None:
+        choices = {
+            "loss": ("inverse", "log"),
+            "weighting": ("paper", "raft"),
+            "schedule": ("step", "cosine"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise InputError(
+                    f"TrainConfig.{name}", f"one of {allowed}", repr(getattr(self, name))
+                )
 
 
 def normalized_inverse_depth(depth: Tensor, gt: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
@@ -119,56 +155,134 @@ def normalized_inverse_depth(depth: Tensor, gt: Tensor, valid: Tensor) -> tuple[
     big = torch.finfo(gt.dtype).max
     lo = torch.where(valid, inv_gt, torch.full_like(gt, big)).flatten(1).amin(1)
     hi = inv_gt.flatten(1).amax(1)
+    # A sample with no valid pixel gets the unit range (its terms are masked anyway).
+    empty = ~valid.flatten(1).any(1)
+    lo = torch.where(empty, torch.zeros_like(lo), lo)
+    hi = torch.where(empty, torch.ones_like(hi), hi)
     span = (hi - lo).clamp_min(1e-6 * hi.clamp_min(1e-12))[:, None, None]
     lo = lo[:, None, None]
     return (1.0 / depth.clamp_min(1e-12) - lo) / span, (inv_gt - lo) / span
 
 
-def _downsample_gt(gt: Tensor, size: tuple[int, int]) -> Tensor:
-    """Nearest ground truth at the centres of a coarser grid (``(B, H, W) -> (B, h, w)``)."""
+def _subsample_gt(gt: Tensor, size: tuple[int, int]) -> Tensor:
+    """Ground truth on a stride-s grid whose pixel ``j`` is input pixel ``s j``.
+
+    ``(B, H, W) -> (B, h, w)`` with ``h = ceil(H / s)``: the network's coarse
+    outputs follow that convention (docs/design.md), so this is exact, with no
+    interpolation and no stretching.
+    """
     H, W = gt.shape[-2:]
     h, w = size
-    ys = ((torch.arange(h, device=gt.device) + 0.5) * H / h).long().clamp_max(H - 1)
-    xs = ((torch.arange(w, device=gt.device) + 0.5) * W / w).long().clamp_max(W - 1)
-    return gt[:, ys][:, :, xs]
+    s = -(-H // h)
+    if -(-H // s) != h or -(-W // s) != w:
+        raise ValueError(f"ground truth {H}x{W} does not subsample to {h}x{w}")
+    return gt[:, ::s, ::s]
+
+
+def _masked_mean(err: Tensor, valid: Tensor) -> Tensor:
+    """Mean over samples of per-sample means over ``valid`` (0 for a sample with none)."""
+    v = valid.flatten(1)
+    return ((err * valid).flatten(1).sum(1) / v.sum(1).clamp_min(1)).mean()
+
+
+def _depth_error(pred: Tensor, gt: Tensor, loss: str) -> Tensor:
+    """Per-pixel error ``(B, H, W)`` of one prediction (0 where ``gt <= 0``)."""
+    valid = gt > 0
+    if loss == "log":
+        err = (pred.clamp_min(1e-12).log() - gt.clamp_min(1e-12).log()).abs()
+    else:
+        pn, gn = normalized_inverse_depth(pred, gt, valid)
+        # Bounded: a prediction at the epipole (inverse depth without bound) or at
+        # infinity costs at most what a gross error inside the range does.
+        err = (pn.clamp(-1.0, 2.0) - gn).abs()
+    return torch.where(valid, err, torch.zeros_like(err))
+
+
+def search_loss(logits: Tensor, depth: Tensor, valid: Tensor, gt: Tensor) -> Tensor:
+    """Cross-entropy of the global search against the ground truth's place on each segment.
+
+    The target spreads over the two samples that bracket the true inverse
+    depth, in proportion to how near each is (range-free: the samples come
+    from the geometry).
+
+    Args:
+        logits: ``(B, S, N, M)`` correlation logits.
+        depth: ``(B, S, N, M)`` reference depth of each sample (increasing in M).
+        valid: ``(B, S, N)`` the segment is visible.
+        gt: ``(B, N)`` ground-truth depth at the same pixels, 0 where unknown.
+
+    Returns:
+        Scalar loss (0 where no pixel has a target).
+    """
+    inv = 1.0 / depth.clamp_min(1e-12)
+    inv_gt = (1.0 / gt.clamp_min(1e-12))[:, None, :, None]
+    M = inv.shape[-1]
+    m = (inv >= inv_gt).sum(-1, keepdim=True) - 1
+    ok = valid & (gt > 0)[:, None] & (m[..., 0] >= 0) & (m[..., 0] <= M - 2)
+    m = m.clamp(0, M - 2)
+    a, b = inv.gather(-1, m), inv.gather(-1, m + 1)
+    f = ((a - inv_gt) / (a - b).clamp_min(1e-12)).clamp(0, 1)
+    logp = torch.log_softmax(logits, dim=-1)
+    nll = -((1 - f) * logp.gather(-1, m) + f * logp.gather(-1, m + 1))[..., 0]
+    nll = torch.where(ok, nll, torch.zeros_like(nll))
+    return nll.sum() / ok.sum().clamp_min(1)
 
 
 def sequence_loss(
-    out: ModelOutput, gt: Tensor, gamma: float = 0.9, conf_weight: float = 0.1
+    out: ModelOutput,
+    gt: Tensor,
+    gamma: float = 0.9,
+    conf_weight: float = 0.1,
+    loss: str = "inverse",
+    weighting: str = "paper",
+    search_weight: float = 0.5,
 ) -> tuple[Tensor, dict[str, float]]:
-    """L1 on normalised inverse depth over every iteration of both stages (eq. 9).
+    """Sequence loss over every iteration of both stages (eq. 9, or its variants).
 
-    Iteration ``k`` of each stage (from 0) weighs ``gamma^k``, as the paper
-    writes it. The loss is a mean over samples of per-sample means, so a
-    batch split across processes averages to the same value. A confidence
-    head is trained beside it: BCE against "inverse-depth error below 5%".
+    ``loss="inverse"``, ``weighting="paper"`` is the paper's: L1 on inverse
+    depth normalised by the ground truth's own range, iteration ``k`` of each
+    stage (from 0) weighing ``gamma^k``. The loss is a mean over samples of
+    per-sample means, so a batch split across processes averages to the same
+    value. A confidence head is trained beside it (BCE against "inverse-depth
+    error below 5%"), and with ``init="search"`` the global search gets a
+    cross-entropy term (:func:`search_loss`).
 
     Args:
         out: the model's output in training mode (every iteration upsampled).
         gt: ``(B, H, W)`` ground-truth depth, 0 where unknown.
         gamma: decay.
         conf_weight: weight of the confidence term.
+        loss: ``"inverse"`` or ``"log"``.
+        weighting: ``"paper"`` or ``"raft"``.
+        search_weight: weight of the search term.
 
     Returns:
         ``(loss, parts)``: the scalar loss and its parts as floats.
     """
     total = gt.new_zeros(())
     parts: dict[str, float] = {}
-    for name, preds in (("coarse", out.coarse_depths), ("fine", out.fine_depths)):
-        for k, pred in enumerate(preds):
-            H, W = pred.shape[-2:]
-            g = gt if gt.shape[-2:] == (H, W) else _downsample_gt(gt, (H, W))
-            valid = g > 0
-            pn, gn = normalized_inverse_depth(pred.float(), g, valid)
-            err = ((pn - gn).abs() * valid).flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)
-            term = err.mean()
-            total = total + gamma**k * term
-            parts[f"{name}_{k}"] = float(term.detach())
+    seq = [("coarse", k, p) for k, p in enumerate(out.coarse_depths)]
+    seq += [("fine", k, p) for k, p in enumerate(out.fine_depths)]
+    for j, (name, k, pred) in enumerate(seq):
+        H, W = pred.shape[-2:]
+        g = gt if gt.shape[-2:] == (H, W) else _subsample_gt(gt, (H, W))
+        term = _masked_mean(_depth_error(pred.float(), g, loss), g > 0)
+        w = gamma**k if weighting == "paper" else gamma ** (len(seq) - 1 - j)
+        total = total + w * term
+        parts[f"{name}_{k}"] = float(term.detach())
+    if out.search is not None and search_weight > 0:
+        h, w = out.init_depth.shape[-2:]
+        hs, ws = out.search.size
+        g = F.pad(_subsample_gt(gt, (h, w)), (0, ws - w, 0, hs - h)).reshape(gt.shape[0], -1)
+        logits = out.search.logits.float()
+        term = search_loss(logits, out.search.depth.float(), out.search.valid, g)
+        total = total + search_weight * term
+        parts["search"] = float(term.detach())
     valid = gt > 0
     rel = ((1.0 / out.depth.detach().clamp_min(1e-12)) * gt - 1).abs()
     target = (rel < 0.05).float()
     bce = F.binary_cross_entropy_with_logits(out.confidence_logits, target, reduction="none")
-    conf = ((bce * valid).flatten(1).sum(1) / valid.flatten(1).sum(1).clamp_min(1)).mean()
+    conf = _masked_mean(bce, valid)
     parts["confidence"] = float(conf.detach())
     total = total + conf_weight * conf
     parts["loss"] = float(total.detach())
@@ -242,7 +356,15 @@ def _make_dataset(cfg: TrainConfig) -> torch.utils.data.Dataset[dict[str, Tensor
         from gdmvs.data.synthetic import SyntheticDataset
 
         length = cfg.epochs * cfg.steps_per_epoch * cfg.batch_size
-        return SyntheticDataset(length, cfg.height, cfg.width, cfg.num_views)
+        return SyntheticDataset(
+            length,
+            cfg.height,
+            cfg.width,
+            cfg.num_views,
+            rigs=cfg.rigs,
+            photo_textures=cfg.photo_textures,
+            augment=cfg.augment,
+        )
     from gdmvs.data import datasets
 
     if cfg.dataset == "dtu":
@@ -277,7 +399,21 @@ def _collate(items: list[dict[str, Tensor]]) -> dict[str, Tensor]:
 
 
 def _lr(cfg: TrainConfig, step: int) -> float:
-    return cfg.lr * 0.5 ** ((step // cfg.steps_per_epoch) // cfg.lr_halve_every)
+    warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
+    if cfg.schedule == "cosine":
+        total = cfg.epochs * cfg.steps_per_epoch
+        progress = min(1.0, max(0, step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
+        return cfg.lr * warm * 0.5 * (1 + math.cos(math.pi * progress))
+    return cfg.lr * warm * 0.5 ** ((step // cfg.steps_per_epoch) // cfg.lr_halve_every)
+
+
+def _load_matching(model: GDPoseMVS, path: str) -> int:
+    """Copy every parameter of a weights file whose name and shape match; returns the count."""
+    src = load_model(path).state_dict()
+    own = model.state_dict()
+    same = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(same, strict=False)
+    return len(same)
 
 
 def _save_optimizer(opt: torch.optim.Optimizer, step: int, path: Path) -> None:
@@ -361,6 +497,8 @@ def train(
     torch.manual_seed(cfg.seed)
     model_cfg: ModelConfig = cfg.model or preset(cfg.preset)
     model = load_model(ckpt) if resume else GDPoseMVS(model_cfg)
+    if cfg.init_weights and not resume:
+        _load_matching(model, cfg.init_weights)
     model = model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = _load_optimizer(opt, opt_path) if resume else 0
@@ -387,6 +525,7 @@ def train(
         "coarse_0",
         "fine_last",
         "confidence",
+        "search",
         "abs_rel",
         "delta_1.05",
         "seconds",
@@ -417,7 +556,15 @@ def train(
             output = net(
                 batch["images"], batch["K"], batch["poses"], iters=cfg.iters, return_all=True
             )
-        loss, parts = sequence_loss(output, batch["depths"][:, 0], cfg.gamma, cfg.conf_weight)
+        loss, parts = sequence_loss(
+            output,
+            batch["depths"][:, 0],
+            cfg.gamma,
+            cfg.conf_weight,
+            cfg.loss,
+            cfg.weighting,
+            cfg.search_weight,
+        )
         opt.zero_grad(set_to_none=True)
         torch.autograd.backward(loss)
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -443,6 +590,7 @@ def train(
                 parts.get("coarse_0", float("nan")),
                 fine_last,
                 parts["confidence"],
+                parts.get("search", ""),
                 metrics.get("abs_rel", ""),
                 metrics.get("delta_1.05", ""),
                 round(time.time() - t0, 2),

@@ -46,6 +46,7 @@ from gdmvs.errors import InputError
 
 __all__ = [
     "HELDOUT_FIRST_SEED",
+    "RIGS",
     "SCALE_RANGE",
     "SyntheticDataset",
     "SyntheticScene",
@@ -60,7 +61,9 @@ HELDOUT_FIRST_SEED = 1_000_000
 SCALE_RANGE = (1e-2, 1e2)
 """The range the global scene scale is drawn from, log-uniformly."""
 
-Rig = Literal["ring", "forward", "random"]
+Rig = Literal["ring", "forward", "stereo", "random"]
+RIGS = ("ring", "forward", "stereo")
+"""The camera rigs; ``"random"`` draws ring or forward from the seed."""
 
 _EPS_T = 1e-4  # smallest accepted ray parameter (unit scale), against self-hits
 _INF = float("inf")
@@ -491,6 +494,19 @@ def _cameras(seed: int, rig: str, height: int, width: int, num_views: int) -> _C
             look = target + d.ut(-0.15, 0.15, 3)
             rots.append(_small_rotation(d, 3.0) @ _look_at(c, look))
             centres.append(c)
+    elif rig == "stereo":
+        # Rectified: one rotation, centres on the camera's x axis (ref, +b, -b, +2b, ...),
+        # disparities up to about a quarter of the image width.
+        dist0, el0 = d.u(2.8, 4.5), math.radians(d.u(4.0, 25.0))
+        c0 = target + dist0 * _direction(d.u(0.0, 2 * math.pi), el0)
+        yaw, pitch = math.radians(d.u(-12.0, 12.0)), math.radians(d.u(-5.0, 5.0))
+        r0 = _axis_rotation(0, pitch) @ _axis_rotation(1, yaw) @ _look_at(c0, target)
+        base = dist0 * math.exp(d.u(math.log(0.02), math.log(0.15)))
+        for v in range(num_views):
+            k = (v + 1) // 2 * (1 if v % 2 else -1)
+            c = c0 + r0.T @ torch.tensor([base * k, 0.0, 0.0], dtype=torch.float64)
+            rots.append(r0)
+            centres.append(c)
     else:
         dist0, el0 = d.u(2.8, 4.5), math.radians(d.u(4.0, 25.0))
         c0 = target + dist0 * _direction(d.u(0.0, 2 * math.pi), el0)
@@ -512,11 +528,15 @@ def _cameras(seed: int, rig: str, height: int, width: int, num_views: int) -> _C
     f0 = (width / 2) / math.tan(hfov / 2)
     vary_f = d.p(0.5)
     ks: list[Tensor] = []
+    cy0 = 0.0
     for v in range(num_views):
         fx = f0 * (d.u(0.9, 1.1) if vary_f and v > 0 else 1.0)
         fy = fx * d.u(0.98, 1.02)
         cx = (width - 1) / 2 + d.u(-0.03, 0.03) * width
         cy = (height - 1) / 2 + d.u(-0.03, 0.03) * height
+        if rig == "stereo":  # rectified: shared focal lengths and row; cx may differ
+            fx, fy = f0, f0
+            cy = cy0 = cy if v == 0 else cy0
         ks.append(
             torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
         )
@@ -860,8 +880,8 @@ def _check_args(height: int, width: int, num_views: int, rig: str) -> None:
         raise InputError("height, width", "image sizes >= 2", f"{height} x {width}")
     if num_views < 1:
         raise InputError("num_views", "at least 1 view", str(num_views))
-    if rig not in ("ring", "forward", "random"):
-        raise InputError("rig", "'ring', 'forward' or 'random'", repr(rig))
+    if rig not in (*RIGS, "random"):
+        raise InputError("rig", "'ring', 'forward', 'stereo' or 'random'", repr(rig))
 
 
 def render_scene(
@@ -871,6 +891,7 @@ def render_scene(
     num_views: int = 5,
     rig: Rig = "random",
     scale: float | None = None,
+    photo_textures: bool = False,
 ) -> SyntheticScene:
     """Render one procedural scene with exact depth, deterministically from ``seed``.
 
@@ -884,9 +905,13 @@ def render_scene(
         width: image width W in pixels.
         num_views: number of views V; view 0 is the reference.
         rig: ``"ring"`` (object-centric arc), ``"forward"`` (forward-facing, on a
-            plane), or ``"random"`` (either, drawn from the seed).
+            plane), ``"stereo"`` (rectified cameras on a line, sideways
+            baselines) or ``"random"`` (ring or forward, drawn from the seed).
         scale: global scale of geometry and translations; ``None`` draws it
             log-uniformly from :data:`SCALE_RANGE`.
+        photo_textures: texture about half of the surfaces with photographs
+            (:mod:`gdmvs.data.textures`), drawn from a separate stream of the
+            seed, so ``False`` renders exactly the scene it always did.
 
     Returns:
         The scene: images (V, 3, H, W), depths (V, H, W), K (V, 3, 3), poses
@@ -956,6 +981,8 @@ def render_scene(
     )
     w = _pattern(scene, local, flat_idx, footprint, lattice)[:, None]
     albedo = scene.col0[flat_idx] + (scene.col1[flat_idx] - scene.col0[flat_idx]) * w
+    if photo_textures:
+        albedo = _photo_albedo(seed, scene, albedo, local, normals, footprint, flat_idx)
     lambert = (normals @ scene.light_dir).clamp(min=0.0)
     shade = scene.ambient + (1.0 - scene.ambient) * lambert
     shade = torch.where(scene.ptype[flat_idx] == _BACKGROUND, scene.bg_gain, shade)
@@ -983,6 +1010,44 @@ def render_scene(
         scale=float(scale),
         rig=rig,
     )
+
+
+def _photo_albedo(
+    seed: int,
+    scene: _Scene,
+    albedo: Tensor,
+    local: Tensor,
+    normals: Tensor,
+    footprint: Tensor,
+    idx: Tensor,
+) -> Tensor:
+    """Replace the albedo of photo-textured primitives (stream 7 of the seed)."""
+    from gdmvs.data.textures import PHOTO_NAMES, photo_colour
+
+    d = _Draw(_generator(seed, 7))
+    P = len(scene.kind)
+    use = torch.tensor([d.p(0.5) for _ in range(P)])
+    photo = torch.tensor([d.i(0, len(PHOTO_NAMES) - 1) for _ in range(P)])
+    density = torch.tensor([math.exp(d.u(math.log(30.0), math.log(300.0))) for _ in range(P)])
+    angle = torch.tensor([d.u(0.0, 2 * math.pi) for _ in range(P)])
+    gain = torch.exp(d.ut(-0.3, 0.3, P, 1)) * (1 + d.ut(-0.2, 0.2, P, 3))
+    m = use[idx]
+    if not bool(m.any()):
+        return albedo
+    j = idx[m]
+    n_local = torch.einsum("nk,nkj->nj", normals[m], scene.tex_rot[j])
+    col = photo_colour(
+        local[m],
+        n_local,
+        footprint[m],
+        photo[j],
+        density[j].float(),
+        angle[j].float(),
+        gain[j].float(),
+    )
+    out = albedo.clone()
+    out[m] = col
+    return out
 
 
 def render_batch(
@@ -1052,6 +1117,35 @@ def heldout_scenes(
     return [render_scene(first_seed + i, height, width, num_views) for i in range(n)]
 
 
+def photometric_augment(images: Tensor, seed: int) -> Tensor:
+    """Per-view photometric changes a real camera makes, reproducible from ``seed``.
+
+    Brightness, contrast, saturation and hue jitter, gamma, blur, noise and
+    JPEG artefacts, drawn independently for every view with
+    ``kornia.augmentation``; geometry (and so the depth) is untouched.
+
+    Args:
+        images: ``(V, 3, H, W)`` in [0, 1].
+        seed: seeds the draws (the global RNG is left as it was).
+
+    Returns:
+        ``(V, 3, H, W)`` in [0, 1].
+    """
+    import kornia.augmentation as KA
+
+    aug = torch.nn.Sequential(
+        KA.ColorJiggle(0.15, 0.15, 0.15, 0.02, p=0.8),
+        KA.RandomGamma((0.85, 1.2), p=0.5),
+        KA.RandomGaussianBlur((5, 5), (0.1, 1.2), p=0.3),
+        KA.RandomGaussianNoise(std=0.015, p=0.4),
+        KA.RandomJPEG(jpeg_quality=(40.0, 95.0), p=0.3),
+    )
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        out: Tensor = aug(images)
+    return out.clamp(0.0, 1.0).contiguous()
+
+
 class SyntheticDataset(torch.utils.data.Dataset[dict[str, Tensor]]):
     """Map-style dataset of procedural scenes; item ``i`` renders seed ``seed_offset + i``.
 
@@ -1063,9 +1157,12 @@ class SyntheticDataset(torch.utils.data.Dataset[dict[str, Tensor]]):
         height: image height H.
         width: image width W.
         num_views: views per scene V.
-        rig: as in :func:`render_scene`.
+        rig: as in :func:`render_scene` (ignored when ``rigs`` is given).
         seed_offset: seed of item 0; all seeds must stay below
             :data:`HELDOUT_FIRST_SEED`.
+        rigs: draw each item's rig from these (stream 6 of its seed).
+        photo_textures: as in :func:`render_scene`.
+        augment: apply :func:`photometric_augment` to each item.
 
     Raises:
         InputError: if the seeds reach into the held-out range, or for bad sizes.
@@ -1084,8 +1181,15 @@ class SyntheticDataset(torch.utils.data.Dataset[dict[str, Tensor]]):
         num_views: int = 5,
         rig: Rig = "random",
         seed_offset: int = 0,
+        rigs: Sequence[str] | None = None,
+        photo_textures: bool = False,
+        augment: bool = False,
     ) -> None:
         _check_args(height, width, num_views, rig)
+        for r in rigs or ():
+            _check_args(height, width, num_views, r)
+        if rigs is not None and len(rigs) == 0:
+            raise InputError("rigs", f"at least one of {RIGS}", "an empty sequence")
         if length < 0 or seed_offset < 0 or seed_offset + length > HELDOUT_FIRST_SEED:
             raise InputError(
                 "length, seed_offset",
@@ -1094,13 +1198,28 @@ class SyntheticDataset(torch.utils.data.Dataset[dict[str, Tensor]]):
             )
         self.length, self.height, self.width = length, height, width
         self.num_views, self.rig, self.seed_offset = num_views, rig, seed_offset
+        self.rigs = tuple(rigs) if rigs is not None else None
+        self.photo_textures, self.augment = photo_textures, augment
 
     def __len__(self) -> int:
         return self.length
+
+    def rig_of(self, seed: int) -> str:
+        """The rig item ``seed`` is rendered with."""
+        if self.rigs is None:
+            return self.rig
+        return self.rigs[_Draw(_generator(seed, 6)).i(0, len(self.rigs) - 1)]
 
     def __getitem__(self, i: int) -> dict[str, Tensor]:
         """Render item ``i``: ``images`` (V, 3, H, W), ``depths`` (V, H, W), ``K``, ``poses``."""
         if not -self.length <= i < self.length:
             raise IndexError(f"index {i} out of range for {self.length} scenes")
         seed = self.seed_offset + (i % self.length)
-        return render_scene(seed, self.height, self.width, self.num_views, self.rig).to_dict()
+        rig: Any = self.rig_of(seed)
+        scene = render_scene(
+            seed, self.height, self.width, self.num_views, rig, photo_textures=self.photo_textures
+        )
+        item = scene.to_dict()
+        if self.augment:
+            item["images"] = photometric_augment(item["images"], _splitmix64(seed) % 2**62)
+        return item
