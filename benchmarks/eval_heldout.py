@@ -2,11 +2,15 @@
 
     python benchmarks/eval_heldout.py                                   # bundled weights
     python benchmarks/eval_heldout.py runs/a/final.safetensors untrained:small
+    python benchmarks/eval_heldout.py --size 256 320 --size 512 640 --size 768 1024
 
 Each argument is a weights file or ``untrained:PRESET`` (random init, seed 0).
 The set: ``heldout_scenes(50, 256, 320, 5)`` (seeds from 1,000,000, never used
 for training). Metrics over all reference pixels of all scenes: AbsRel and
-the fraction with max(d/gt, gt/d) < 1.05 (and < 1.25).
+the fraction with max(d/gt, gt/d) < 1.05 (and < 1.25). With several
+``--size`` the same scenes (seeds and cameras) are rendered at each size, so
+the figures show how the weights hold up as images grow; each size also
+reports its AbsRel over the first size's.
 """
 
 from __future__ import annotations
@@ -34,17 +38,32 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("models", nargs="*", help="weights files or untrained:PRESET")
     p.add_argument("--scenes", type=int, default=50)
-    p.add_argument("--size", type=int, nargs=2, default=[256, 320])
+    p.add_argument("--size", type=int, nargs=2, action="append", help="H W (repeatable)")
     p.add_argument("--views", type=int, default=5)
     args = p.parse_args()
     specs = args.models or [str(bundled_weights_path())]
-    scenes = heldout_scenes(args.scenes, args.size[0], args.size[1], args.views)
+    sizes = args.size or [[256, 320]]
     out: dict[str, object] = {
         "benchmark": "heldout",
         "scenes": args.scenes,
-        "size": args.size,
+        "size": sizes[0] if len(sizes) == 1 else sizes,
         "views": args.views,
     }
+    if len(sizes) == 1:
+        out["models"] = score(specs, heldout_scenes(args.scenes, *sizes[0], args.views))
+    else:
+        per_size = {}
+        for h, w in sizes:
+            per_size[f"{h}x{w}"] = score(specs, heldout_scenes(args.scenes, h, w, args.views))
+        first = next(iter(per_size.values()))
+        for rows in per_size.values():
+            for spec, row in rows.items():
+                row["abs_rel_vs_first_size"] = round(row["abs_rel"] / first[spec]["abs_rel"], 3)
+        out["sizes"] = per_size
+    print(json.dumps(out))
+
+
+def score(specs: list[str], scenes: list) -> dict[str, dict[str, float]]:
     rows = {}
     for spec in specs:
         net = model_for(spec)
@@ -67,8 +86,7 @@ def main() -> None:
             "seconds_per_scene": round((time.perf_counter() - t0) / len(scenes), 3),
             "params": sum(q.numel() for q in net.parameters()),
         }
-    out["models"] = rows
-    print(json.dumps(out))
+    return rows
 
 
 if __name__ == "__main__":
