@@ -78,7 +78,7 @@ def test_scaling_translations_scales_depth(net, s):
     scaled[:, :3, 3] *= s
     d1 = estimate_depth(images[0], images[1:], K, poses, model=net).depth
     d2 = estimate_depth(images[0], images[1:], K, scaled, model=net).depth
-    assert float(((d2 / s - d1).abs() / d1).median()) < 1e-4
+    assert float(((d2 / s - d1).abs() / d1).max()) < 1e-4
 
 
 def test_inputs_are_not_mutated_and_model_mode_restored(net):
@@ -136,7 +136,7 @@ def _bad_cases():
             ["K", "one matrix per view", "3"],
         ),
         "poses count": ((ref, srcs, K, poses[:2]), InputError, ["poses", "one matrix per view"]),
-        "poses not 4x4": ((ref, srcs, K, poses[:, :3]), InputError, ["poses", "(..., 4, 4)"]),
+        "poses not 4x4": ((ref, srcs, K, poses[:, :2]), InputError, ["poses", "(..., 4, 4)"]),
         "bottom row": (
             (ref, srcs, K, with_pose(lambda p: p[1, 3].fill_(1.0))),
             InputError,
@@ -175,9 +175,9 @@ def _bad_cases():
             ["K[0]", "last row"],
         ),
         "zero baseline": (
-            (ref, srcs, K, with_pose(lambda p: p[2].copy_(torch.eye(4)))),
+            (ref, srcs, K, with_pose(lambda p: p[1:].copy_(torch.eye(4)))),
             InputError,
-            ["poses[2]", "zero baseline"],
+            ["poses", "every source at zero baseline"],
         ),
         "no sources": ((ref, [], K, poses[:1]), InputError, ["srcs", "at least one source"]),
         "1 channel": ((ref[:1], srcs, K, poses), InputError, ["ref", "3 colour channels", "got 1"]),

@@ -9,21 +9,30 @@ the view and what was expected.
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from gdmvs.errors import InputError, InputTypeError, check_finite
-from gdmvs.geometry import camera_centers
+from gdmvs.geometry import camera_centers, inverse_pose, pixel_grid, transform_points, unproject
 from gdmvs.model import GDPoseMVS
+from gdmvs.sampling import stride_upsample
 from gdmvs.weights import load_model
 
-__all__ = ["MIN_IMAGE_SIZE", "DepthPredictor", "DepthResult", "estimate_depth", "prepare_inputs"]
+__all__ = [
+    "MIN_IMAGE_SIZE",
+    "ZERO_BASELINE",
+    "DepthPredictor",
+    "DepthResult",
+    "estimate_depth",
+    "prepare_inputs",
+    "world_points",
+]
 
 MIN_IMAGE_SIZE = 32
 """Smallest image side the network accepts (the coarse stage runs at 1/16)."""
@@ -53,10 +62,100 @@ class DepthResult:
     iterations: tuple[Tensor, ...]
     scale: Tensor
 
+    def to_numpy(self) -> dict[str, np.ndarray]:
+        """The result as float32 numpy arrays (on the CPU).
+
+        Returns:
+            ``depth`` and ``confidence`` ``(H, W)`` / ``(B, H, W)``, ``scale``,
+            and, when iterations were asked for, ``iterations`` stacked as
+            ``(T, H, W)`` / ``(T, B, H, W)``.
+        """
+        out = {
+            "depth": self.depth.detach().float().cpu().numpy(),
+            "confidence": self.confidence.detach().float().cpu().numpy(),
+            "scale": self.scale.detach().float().cpu().numpy(),
+        }
+        if self.iterations:
+            out["iterations"] = torch.stack(self.iterations).detach().float().cpu().numpy()
+        return out
+
+
+def world_points(
+    depth: ArrayLike,
+    K: ArrayLike,
+    pose: ArrayLike,
+    image: ArrayLike | None = None,
+    mask: ArrayLike | None = None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The 3D points of a depth map in world coordinates, and their colours.
+
+    Args:
+        depth: ``(H, W)`` z-depth of the reference view (e.g. ``result.depth``).
+        K: ``(3, 3)`` its intrinsics.
+        pose: its ``(4, 4)`` or ``(3, 4)`` world-to-camera pose.
+        image: optional ``(H, W, 3)`` uint8 or ``(3, H, W)`` float image for colours.
+        mask: optional ``(H, W)`` bool, the pixels to keep (default: all with
+            finite positive depth).
+
+    Returns:
+        ``(points (N, 3) float64, colours (N, 3) uint8 or None)``, row-major over
+        the kept pixels.
+
+    Example:
+        >>> K = np.array([[10.0, 0, 1.5], [0, 10.0, 1.5], [0, 0, 1]])
+        >>> pts, _ = world_points(np.full((4, 4), 2.0), K, np.eye(4))
+        >>> pts.shape, float(pts[:, 2].max())
+        ((16, 3), 2.0)
+    """
+    d = _to_tensor(depth, "depth").detach().double().cpu()
+    if d.ndim != 2:
+        raise InputError("depth", "a depth map (H, W)", f"shape {tuple(d.shape)}")
+    H, W = d.shape
+    Km = _matrices(K, "K", 3, 1, 1)[0, 0]
+    pt = _to_tensor(pose, "pose")
+    Pm = _matrices(pt[None] if pt.ndim == 2 else pt, "pose", 4, 1, 1)
+    keep = torch.isfinite(d) & (d > 0)
+    if mask is not None:
+        m = _to_tensor(mask, "mask").cpu()
+        if tuple(m.shape) != (H, W):
+            raise InputError("mask", f"shape ({H}, {W})", f"shape {tuple(m.shape)}")
+        keep &= m.bool()
+    pix = pixel_grid(H, W, torch.float64)[keep.reshape(-1)]
+    cam = unproject(pix, d.reshape(-1)[keep.reshape(-1)], Km)
+    world = transform_points(inverse_pose(Pm[0, 0]), cam)
+    colours = None
+    if image is not None:
+        img = _image(image, "image", None, batched=False)[0]  # (3, H, W) float
+        if tuple(img.shape[1:]) != (H, W):
+            raise InputError("image", f"the depth map's size {H}x{W}", f"{tuple(img.shape[1:])}")
+        rgb = img.permute(1, 2, 0).reshape(-1, 3)[keep.reshape(-1).to(img.device)]
+        colours = (rgb * 255).round().clamp(0, 255).to(torch.uint8).cpu().numpy()
+    return world.numpy(), colours
+
+
+def _pil_to_array(x: object, arg: str, view: int | None) -> np.ndarray | None:
+    """A PIL image as ``(H, W, 3)`` uint8, by the rule in docs/api.md; None if not PIL."""
+    mod = type(x).__module__
+    if not mod.startswith("PIL."):
+        return None
+    mode = getattr(x, "mode", "")
+    if mode in ("RGB", "RGBA", "RGBX", "L", "LA", "P", "PA", "CMYK", "YCbCr", "1"):
+        # Alpha is dropped, greyscale and palette images are replicated to RGB.
+        return np.asarray(x.convert("RGB"))  # type: ignore[attr-defined]
+    raise InputError(
+        arg,
+        "a colour or greyscale 8-bit image (PIL modes RGB, RGBA, L, LA, P, ...)",
+        f"PIL mode {mode!r}; convert it first, e.g. to 8-bit RGB",
+        view,
+    )
+
 
 def _to_tensor(x: object, arg: str, view: int | None = None) -> Tensor:
     if isinstance(x, Tensor):
         return x
+    pil = _pil_to_array(x, arg, view)
+    if pil is not None:
+        x = pil
     if isinstance(x, np.ndarray):
         if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
             raise InputTypeError(arg, "a numeric array", x, view)
@@ -74,6 +173,9 @@ def _to_tensor(x: object, arg: str, view: int | None = None) -> Tensor:
 
 def _image(x: object, arg: str, view: int | None, batched: bool) -> Tensor:
     """One image (or a batch of images) as float ``(B, 3, H, W)`` in [0, 1]."""
+    pil = _pil_to_array(x, arg, view)
+    if pil is not None:
+        x = pil
     is_numpy = isinstance(x, np.ndarray)
     t = _to_tensor(x, arg, view)
     want = 4 if batched else 3
@@ -129,15 +231,33 @@ def _sources(srcs: object, batched: bool) -> list[Tensor]:
     return [_image(x, "srcs", i, batched) for i, x in enumerate(items)]
 
 
-def _matrices(x: object, arg: str, n: int, views: int, batch: int) -> Tensor:
-    """K or poses as float64 ``(B, V, n, n)``."""
+def _matrices(x: object, arg: str, n: int, views: int, batch: int, batched: bool = False) -> Tensor:
+    """K or poses as float64 ``(B, V, n, n)`` on the CPU (checks never touch a GPU).
+
+    ``K`` may be ``(3, 3)`` (shared by every view), ``(V, 3, 3)`` (unbatched
+    calls) or ``(B, V, 3, 3)``; a batched call never takes a 3-D ``K``, since
+    ``(V, 3, 3)`` and a kornia-style ``(B, 3, 3)`` look alike. Poses may be
+    ``(V, 4, 4)`` (shared by the batch) or ``(B, V, 4, 4)``, and any of them
+    ``3 x 4`` ``[R | t]`` instead of ``4 x 4``.
+    """
     t = _to_tensor(x, arg)
     if not t.is_floating_point() and t.dtype not in (torch.int32, torch.int64):
         raise InputError(arg, "floating values", f"dtype {t.dtype}")
-    t = t.double()
+    t = t.detach().to("cpu", torch.float64)
     shape = tuple(t.shape)
-    if t.ndim < 2 or shape[-2:] != (n, n):
-        raise InputError(arg, f"matrices of shape (..., {n}, {n})", f"shape {shape}")
+    if n == 4 and t.ndim >= 2 and shape[-2:] == (3, 4):
+        bottom = t.new_tensor([0.0, 0.0, 0.0, 1.0]).expand(*shape[:-2], 1, 4)
+        t = torch.cat([t, bottom], dim=-2)
+    if t.ndim < 2 or tuple(t.shape[-2:]) != (n, n):
+        extra = " or (..., 3, 4)" if n == 4 else ""
+        raise InputError(arg, f"matrices of shape (..., {n}, {n}){extra}", f"shape {shape}")
+    if arg == "K" and batched and t.ndim == 3:
+        raise InputError(
+            arg,
+            f"for a batch, (3, 3) shared or (B, V, 3, 3) per view (B={batch}, V={views}); "
+            "(V, 3, 3) and kornia's (B, 3, 3) are ambiguous: expand one of them",
+            f"shape {shape}",
+        )
     if t.ndim == 2 and arg == "K":
         t = t.expand(views, n, n)
     if t.ndim == 3:
@@ -174,7 +294,7 @@ def _check_intrinsics(K: Tensor) -> None:
 
 def _check_poses(P: Tensor) -> None:
     bottom = P.new_tensor([0.0, 0.0, 0.0, 1.0])
-    eye = torch.eye(3, dtype=P.dtype)
+    eye = torch.eye(3, dtype=P.dtype, device=P.device)
     for v in range(P.shape[1]):
         p = P[:, v]
         if not torch.allclose(p[:, 3], bottom.expand(p.shape[0], 4), atol=1e-6):
@@ -198,18 +318,66 @@ def _check_poses(P: Tensor) -> None:
                 f"det(R) = {float(det.min()):.3g} (a reflection)",
                 v,
             )
+
+
+ZERO_BASELINE = 1e-3
+"""A source whose baseline is below this fraction of the largest is dropped."""
+
+
+def _useful_sources(P: Tensor) -> list[int]:
+    """Indices (1-based views) of the sources that add depth information.
+
+    Baselines are judged relative to the rig, never by an exact zero: a
+    source whose baseline is below :data:`ZERO_BASELINE` times the largest in
+    its batch item is dropped with a warning (its matches carry a thousandth of
+    the depth resolution, and at 1e-12 only rounding). Poses are float64 and
+    already expressed in the reference camera's frame (see ``prepare_inputs``),
+    so a large world offset does not swamp a small baseline.
+
+    Raises:
+        InputError: when every source of a batch item sits at the reference's centre.
+    """
     C = camera_centers(P)
     baselines = (C[:, 1:] - C[:, :1]).norm(dim=-1)  # (B, S)
-    tol = 1e-6 * baselines.amax(dim=1, keepdim=True).clamp_min(1e-300)
-    zero = baselines <= tol
-    if bool(zero.any()):
-        v = int(torch.nonzero(zero.any(dim=0))[0]) + 1
+    longest = baselines.amax(dim=1, keepdim=True)
+    span = C.norm(dim=-1).amax(dim=1, keepdim=True)  # centres' extent, for an absolute floor
+    dead = (longest <= 1e-12 * span.clamp_min(1.0)).squeeze(1) | (longest.squeeze(1) == 0)
+    if bool(dead.any()):
         raise InputError(
             "poses",
-            "a source camera centre away from the reference's (pure rotation has no depth)",
-            "a zero baseline",
-            v,
+            "at least one source camera centre away from the reference's "
+            "(pure rotation has no depth)",
+            "every source at zero baseline"
+            + (f" in batch item {int(dead.nonzero()[0])}" if P.shape[0] > 1 else ""),
         )
+    weak = baselines < ZERO_BASELINE * longest  # (B, S)
+    keep = [v + 1 for v in range(P.shape[1] - 1) if not bool(weak[:, v].all())]
+    mixed = weak[:, [k - 1 for k in keep]].any()
+    if bool(mixed):
+        v = int(weak[:, [k - 1 for k in keep]].any(0).nonzero()[0])
+        raise InputError(
+            "poses",
+            "each source away from the reference in every batch item, or in none",
+            f"a near-zero baseline in some batch items only (source {keep[v] - 1})",
+        )
+    dropped = [v for v in range(1, P.shape[1]) if v not in keep]
+    if dropped:
+        warnings.warn(
+            f"gdmvs: dropping source(s) {[v - 1 for v in dropped]}: baseline below "
+            f"{ZERO_BASELINE:g} x the longest, so they add no depth information",
+            stacklevel=4,
+        )
+    return keep
+
+
+def _in_reference_frame(P: Tensor) -> Tensor:
+    """Poses re-expressed with the reference camera as the world (float64).
+
+    The reference depth does not depend on the world frame, and the network
+    computes relative poses in float32: moving the origin to the reference
+    camera first keeps a small baseline exact under a large world offset.
+    """
+    return P @ inverse_pose(P[:, :1])
 
 
 def prepare_inputs(
@@ -264,10 +432,15 @@ def prepare_inputs(
             "ref", f"images of at least {MIN_IMAGE_SIZE}x{MIN_IMAGE_SIZE} pixels", f"{H}x{W}"
         )
     V = 1 + len(s)
-    Kt = _matrices(K, "K", 3, V, B)
-    Pt = _matrices(poses, "poses", 4, V, B)
+    Kt = _matrices(K, "K", 3, V, B, batched)
+    Pt = _matrices(poses, "poses", 4, V, B, batched)
     _check_intrinsics(Kt)
     _check_poses(Pt)
+    Pt = _in_reference_frame(Pt)
+    keep = _useful_sources(Pt)
+    if len(keep) < V - 1:
+        s = [s[v - 1] for v in keep]
+        Kt, Pt = Kt[:, [0, *keep]], Pt[:, [0, *keep]]
     images = torch.stack([r, *s], dim=1)
     return images, Kt.float().to(images.device), Pt.float().to(images.device), batched
 
@@ -340,10 +513,7 @@ class DepthPredictor:
         its: tuple[Tensor, ...] = ()
         if return_iterations:
             ups = [
-                1.0
-                / F.interpolate(
-                    1.0 / d[:, None], scale_factor=4.0, mode="bilinear", align_corners=False
-                )[:, 0, :H, :W]
+                1.0 / stride_upsample(1.0 / d[:, None], 4, size=(H, W))[:, 0]
                 for d in out.coarse_depths
             ]
             its = tuple(ups + list(out.fine_depths))
