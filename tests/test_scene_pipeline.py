@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -27,6 +28,7 @@ from gdmvs.io import (
 )
 from gdmvs.metrics import DEPTH_METRIC_KEYS, pointcloud_metrics
 from gdmvs.scene_depth import (
+    SceneDepthError,
     estimate_scene_depths,
     evaluate_depth_maps,
     fuse_scene,
@@ -230,6 +232,91 @@ def test_rerun_skips_finished_views(mvsnet_scene, tmp_path, weights, monkeypatch
     assert (out / "preview" / "00000001.png").read_bytes() == preview
 
 
+def test_other_settings_redo_the_views_and_overwrite_redoes_all(
+    mvsnet_scene, tmp_path, weights, monkeypatch
+):
+    out = tmp_path / "out"
+    run_depth(mvsnet_scene, out, weights)
+    record = json.loads((out / "meta" / "00000002.json").read_text())
+    assert record["image"] == "00000002.png" and record["settings"]["iters"] == list(ITERS)
+    assert len(record["settings"]["weights_sha256"]) == 64
+    calls = count_calls(monkeypatch)
+    # Other iterations: every view is redone, not silently reused.
+    assert estimate_scene_depths(
+        mvsnet_scene, out, weights=weights, device="cpu", iters=(1, 1), progress=False
+    ) == [f"{v:08d}.png" for v in range(V)]
+    # Other weights: redone too.
+    torch.manual_seed(5)
+    other = tmp_path / "other.safetensors"
+    save_model(GDPoseMVS(preset("small")), other)
+    assert len(run_depth(mvsnet_scene, out, other)) == V
+    assert run_depth(mvsnet_scene, out, other) == []
+    n = len(calls)
+    assert (
+        len(
+            estimate_scene_depths(
+                mvsnet_scene,
+                out,
+                weights=other,
+                device="cpu",
+                iters=ITERS,
+                progress=False,
+                overwrite=True,
+            )
+        )
+        == V
+    )
+    assert len(calls) == n + V
+
+
+def test_a_killed_run_leaves_exactly_the_files_of_an_uninterrupted_one(
+    mvsnet_scene, tmp_path, weights, monkeypatch
+):
+    clean = tmp_path / "clean"
+    run_depth(mvsnet_scene, clean, weights)
+    killed = tmp_path / "killed"
+    with monkeypatch.context() as m:
+        count_calls(m, fail_after=3)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            run_depth(mvsnet_scene, killed, weights)
+    # What SIGKILL leaves and atomic_write cannot clean up: temporary files of the
+    # view being written, and a preview written before its depth.
+    for folder, suffix in (("preview", ".png"), ("depth", ".pfm"), ("meta", ".json")):
+        (killed / folder).mkdir(exist_ok=True)
+        (killed / folder / f".00000003.a1b2c3d4e5f6.tmp{suffix}").write_bytes(b"half")
+    (killed / "preview" / "00000003.png").write_bytes(
+        (clean / "preview" / "00000003.png").read_bytes()
+    )
+    run_depth(mvsnet_scene, killed, weights)
+    assert files_of(killed) == files_of(clean)
+
+
+def test_a_camera_that_does_not_fit_its_image_fails_that_view_only(
+    tmp_path, synth, weights, capsys
+):
+    root = make_scene(tmp_path / "mvsnet", synth, "mvsnet")
+    cam = root / "cams" / "00000001_cam.txt"
+    lines = cam.read_text().splitlines()
+    k = lines.index("intrinsic") + 1
+    fx, _, cx = lines[k].split()
+    lines[k] = f"{fx} 0 {4 * float(cx)}"  # the camera of an image 4x as wide
+    cam.write_text("\n".join(lines) + "\n")
+    args = ["depth", str(root), "--out", str(tmp_path / "out"), "--weights", str(weights)]
+    code = main([*args, "--device", "cpu", "--iters", "1", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "00000001" in err and "principal point" in err and "outside it" in err
+    # The other views are written, without view 1 as a source.
+    written = sorted(p.stem for p in (tmp_path / "out" / "depth").glob("*.pfm"))
+    assert written == [f"{v:08d}" for v in range(V) if v != 1]
+    with pytest.raises(SceneDepthError) as info:
+        estimate_scene_depths(
+            root, tmp_path / "out2", weights=weights, device="cpu", iters=(1, 1), progress=False
+        )
+    assert info.value.failed and all("principal point" in r for _, r in info.value.failed)
+    assert sorted(view_key(n) for n in info.value.written) == written
+
+
 def test_shards_cover_every_view_once(mvsnet_scene, tmp_path, weights, monkeypatch):
     out = tmp_path / "out"
     a = run_depth(mvsnet_scene, out, weights, shard=(0, 2))
@@ -295,6 +382,13 @@ def test_malformed_scene_gives_a_clear_error(layout, breaker, tmp_path, synth, w
     args = ["depth", str(root), "--out", str(tmp_path / "out"), "--weights", str(weights)]
     code = main([*args, "--device", "cpu", "--iters", "1", "1", "--no-progress"])
     err = capsys.readouterr().err
+    if breaker is _break_image:
+        # One bad view does not abort the run: the rest are written, the exit code says so.
+        assert code == 1
+        assert err.startswith("gdmvs depth: 1 view(s) failed and were skipped")
+        assert culprit in err
+        assert len(list((tmp_path / "out" / "depth").glob("*.pfm"))) == len(synth.images) - 1
+        return
     assert code == 2
     assert err.startswith("gdmvs depth: error: ")
     assert culprit in err

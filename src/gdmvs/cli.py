@@ -119,7 +119,7 @@ def _parse_shard(text: str) -> tuple[int, int]:
 
 
 def _cmd_depth(args: argparse.Namespace) -> int:
-    from gdmvs.scene_depth import estimate_scene_depths
+    from gdmvs.scene_depth import SceneDepthError, estimate_scene_depths
 
     try:
         written = estimate_scene_depths(
@@ -133,7 +133,12 @@ def _cmd_depth(args: argparse.Namespace) -> int:
             shard=args.shard,
             progress=not args.no_progress,
             iters=None if args.iters is None else (args.iters[0], args.iters[1]),
+            overwrite=args.overwrite,
         )
+    except SceneDepthError as e:
+        print(f"wrote {len(e.written)} depth maps to {Path(args.out) / 'depth'}")
+        print(f"gdmvs depth: {e}", file=sys.stderr)
+        return 1
     except (OSError, ImportError) as e:
         raise _scene_errors(e) from e
     print(f"wrote {len(written)} depth maps to {Path(args.out) / 'depth'}")
@@ -210,6 +215,7 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         "--shard", type=_parse_shard, metavar="I/N", help="process views v %% N == I only"
     )
     s.add_argument("--iters", type=int, nargs=2, metavar=("COARSE", "FINE"))
+    s.add_argument("--overwrite", action="store_true", help="redo every view, whatever exists")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_cmd_depth)
 

@@ -6,14 +6,20 @@ COLMAP scene (see :func:`gdmvs.io.load_scene`) and writes, per view::
     OUT/depth/<key>.pfm        metric depth, at the image's own resolution
     OUT/confidence/<key>.pfm   confidence in [0, 1], same size
     OUT/preview/<key>.png      inverse depth, colour-mapped (turbo)
+    OUT/meta/<key>.json        what made them: weights hash, max size, iterations, sources
 
 where ``<key>`` is the image name without its extension (``00000003`` for
 ``images/00000003.jpg``; a name in a sub-folder keeps it: ``cam1/img7``).
 Only one reference view and its sources are in memory at a time, so scenes of
 any length fit. Every file is written to a temporary name and renamed when
 complete, preview first and depth last, so a view whose depth *and*
-confidence files exist is complete: a rerun skips it, and an interrupted run
-resumes with nothing lost or half-written.
+confidence files exist, with a record of the same settings, is complete: a
+rerun skips it (and redoes it when the weights or settings differ), and an
+interrupted run resumes with nothing lost or half-written; temporary files a
+killed run left behind are removed. A view that fails (an unreadable image, a
+camera that does not fit its image) is reported and skipped; the others are
+still written, and the call then raises :class:`SceneDepthError` listing the
+failures.
 
 :func:`fuse_scene` reads those depth maps back, one reference and its sources
 at a time, filters them by geometric consistency and writes one coloured PLY
@@ -23,6 +29,8 @@ scores a folder of depth maps against a ground-truth folder.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import warnings
 from pathlib import Path, PurePosixPath
@@ -33,8 +41,9 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from gdmvs._version import __version__
 from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor
-from gdmvs.errors import InputError, InputTypeError
+from gdmvs.errors import GdmvsError, InputError, InputTypeError
 from gdmvs.fusion import FusedCloud, fuse_depth_maps
 from gdmvs.io import (
     Scene,
@@ -47,6 +56,7 @@ from gdmvs.io import (
     write_pfm,
     write_ply,
 )
+from gdmvs.io._atomic import atomic_write
 from gdmvs.io._common import require
 from gdmvs.io.pfm import _HEADER as _PFM_HEADER
 from gdmvs.io.scene import SceneFormat
@@ -54,6 +64,7 @@ from gdmvs.metrics import depth_metrics
 from gdmvs.model import GDPoseMVS
 
 __all__ = [
+    "SceneDepthError",
     "estimate_scene_depths",
     "evaluate_depth_maps",
     "fuse_scene",
@@ -61,8 +72,24 @@ __all__ = [
     "view_key",
 ]
 
-DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR = "depth", "confidence", "preview"
+DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR = "depth", "confidence", "preview", "meta"
 """Sub-folders of an output folder of :func:`estimate_scene_depths`."""
+
+
+class SceneDepthError(GdmvsError):
+    """Some views of a scene failed; the others were written.
+
+    Attributes:
+        written: image names of the views written by the call.
+        failed: ``(image name, reason)`` of each view that failed.
+    """
+
+    def __init__(self, written: list[str], failed: list[tuple[str, str]]) -> None:
+        self.written, self.failed = written, failed
+        lines = "\n".join(f"  {name}: {reason}" for name, reason in failed)
+        super().__init__(
+            f"{len(failed)} view(s) failed and were skipped, {len(written)} written:\n{lines}"
+        )
 
 
 # --------------------------------------------------------------------------- #
@@ -199,6 +226,19 @@ def _to_size(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x[None, None], size=size, mode="bilinear", align_corners=False)[0, 0]
 
 
+def _check_camera_fits(scene: Scene, v: int, size: tuple[int, int]) -> None:
+    """The principal point must lie on the image: else image and camera do not belong together."""
+    h, w = size
+    cx, cy = float(scene.K[v][0, 2]), float(scene.K[v][1, 2])
+    if not (0.0 <= cx <= w - 1 and 0.0 <= cy <= h - 1):
+        raise SceneFormatError(
+            scene.image_paths[v],
+            f"the image is {w}x{h} but its camera's principal point is ({cx:g}, {cy:g}), "
+            "outside it: the image was resized or cropped without its camera, or belongs "
+            "to another camera",
+        )
+
+
 def _predict_view(
     predictor: DepthPredictor,
     scene: Scene,
@@ -207,13 +247,19 @@ def _predict_view(
     iters: tuple[int, int] | None,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """Depth and confidence ``(H, W)`` of one reference view at its image's resolution."""
-    views = [ref, *scene.sources[ref]]
     ref_image = load_image(scene.image_paths[ref])
+    _check_camera_fits(scene, ref, ref_image.shape[:2])
     h0, w0 = ref_image.shape[:2]
     size = _work_size(h0, w0, max_size)
-    images, Ks = [], []
-    for v in views:
-        img = ref_image if v == ref else load_image(scene.image_paths[v])
+    views, images, Ks = [], [], []
+    for v in [ref, *scene.sources[ref]]:
+        try:
+            img = ref_image if v == ref else load_image(scene.image_paths[v])
+            _check_camera_fits(scene, v, img.shape[:2])
+        except (SceneFormatError, OSError) as exc:
+            # A bad source costs this view one source, not its depth.
+            warnings.warn(f"{scene.names[ref]}: source skipped: {exc}", stacklevel=3)
+            continue
         # Sources of another size (COLMAP scenes mix cameras) are resized to the
         # reference's working size; K follows exactly.
         if img.shape[:2] != size:
@@ -222,8 +268,11 @@ def _predict_view(
             K = np.array(scene.K[v])
         if not img.flags.writeable:  # pillow's buffer: torch warns on read-only arrays
             img = img.copy()
+        views.append(v)
         images.append(img)
         Ks.append(K)
+    if len(views) < 2:
+        raise SceneFormatError(scene.image_paths[ref], "no usable source view")
     del ref_image
     try:
         res = predictor(images[0], images[1:], np.stack(Ks), scene.poses[views], iters=iters)
@@ -249,6 +298,30 @@ def _paths(out: Path, key: str) -> tuple[Path, Path, Path]:
     )
 
 
+def _meta_path(out: Path, key: str) -> Path:
+    return out / META_DIR / f"{key}.json"
+
+
+def _weights_hash(model: GDPoseMVS) -> str:
+    """SHA-256 of the model's configuration and parameters (what the depth depends on)."""
+    h = hashlib.sha256(model.config.to_json().encode())
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().to("cpu", torch.float32).contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _remove_stale_temporaries(out: Path, keys: list[str]) -> None:
+    """Delete the temporary files a killed run left for these views (``atomic_write`` names)."""
+    for folder in (DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR):
+        for key in keys:
+            parent = (out / folder / key).parent
+            if not parent.is_dir():
+                continue
+            for tmp in parent.glob(f".{PurePosixPath(key).name}.*.tmp*"):
+                tmp.unlink(missing_ok=True)
+
+
 def estimate_scene_depths(
     scene_dir: str | os.PathLike[str],
     out_dir: str | os.PathLike[str],
@@ -262,6 +335,7 @@ def estimate_scene_depths(
     shard: tuple[int, int] | None = None,
     progress: bool = True,
     iters: tuple[int, int] | None = None,
+    overwrite: bool = False,
 ) -> list[str]:
     """Estimate the depth of every view of a scene folder and write it to ``out_dir``.
 
@@ -273,9 +347,13 @@ def estimate_scene_depths(
     reference image's resolution ``(H, W)`` and written atomically:
     ``out_dir/depth/<key>.pfm`` (float32 metric depth), ``out_dir/confidence/
     <key>.pfm`` (float32 in [0, 1]) and ``out_dir/preview/<key>.png`` (RGB
-    uint8), with ``<key>`` from :func:`view_key`. Views whose depth and
-    confidence files exist are skipped, so an interrupted run resumes. Views
-    without any source are skipped with a warning.
+    uint8) and ``out_dir/meta/<key>.json`` (the weights' SHA-256, ``max_size``,
+    ``iters`` and ``num_src`` that made them), with ``<key>`` from
+    :func:`view_key`. Views whose depth and confidence exist with a record of
+    the same settings are skipped, so an interrupted run resumes; other
+    settings redo them. Views without any source are skipped with a warning. A
+    view that fails is reported and skipped, and the call raises
+    :class:`SceneDepthError` once the rest are written.
 
     Args:
         scene_dir: an MVSNet scene folder or a COLMAP workspace (``images/``
@@ -294,6 +372,7 @@ def estimate_scene_depths(
             them from torch.distributed / torchrun's environment, else all views.
         progress: show a tqdm bar over this worker's views.
         iters: ``(coarse, fine)`` iterations; default the model's.
+        overwrite: redo every view, whatever exists.
 
     Returns:
         The image names of the views written by this call (skipped views not
@@ -301,8 +380,10 @@ def estimate_scene_depths(
 
     Raises:
         FileNotFoundError: when ``scene_dir`` does not exist.
-        SceneFormatError: naming the file, on a malformed scene, an image that
-            does not decode, or cameras that break the conventions.
+        SceneFormatError: naming the file, on a malformed scene.
+        SceneDepthError: after the other views are written, listing the views
+            that failed (an image that does not decode, a camera that does not
+            fit its image or breaks the conventions).
         InputError: on a bad argument.
         WeightsError: when the weights cannot be used.
 
@@ -321,8 +402,11 @@ def estimate_scene_depths(
         ['00000000.png', '00000001.png', '00000002.png']
         >>> read_pfm(root / "out" / "depth" / "00000002.pfm").shape
         (32, 40)
-        >>> estimate_scene_depths(root / "scene", root / "out", model=net, progress=False)
+        >>> estimate_scene_depths(root / "scene", root / "out", model=net, iters=(1, 1),
+        ...                       progress=False)
         []
+        >>> len(estimate_scene_depths(root / "scene", root / "out", model=net, progress=False))
+        3
     """
     if max_size is not None and (
         isinstance(max_size, bool)
@@ -343,14 +427,35 @@ def estimate_scene_depths(
     out = Path(out_dir)
     mine = shard_views(len(scene), shard)
     rank, world = shard if shard is not None else _world_rank()
+    _remove_stale_temporaries(out, [keys[v] for v in mine])
+
+    if device is None and model is None:
+        device = _default_device()
+    predictor: DepthPredictor | None = None
+    settings: dict[str, object] = {}
+
+    def predictor_and_settings() -> tuple[DepthPredictor, dict[str, object]]:
+        nonlocal predictor, settings
+        if predictor is None:
+            predictor = DepthPredictor(weights=weights, model=model, device=device)
+            settings = {
+                "weights_sha256": _weights_hash(predictor.model),
+                "max_size": max_size,
+                "iters": list(iters) if iters is not None else None,
+                "num_src": num_src,
+            }
+        return predictor, settings
 
     todo = []
     for v in mine:
         depth_path, conf_path, preview_path = _paths(out, keys[v])
-        if depth_path.is_file() and conf_path.is_file():
-            if not preview_path.is_file():  # deleted by hand: cheap to redo
-                save_image(preview_path, _preview(read_pfm(depth_path)))
-            continue
+        if not overwrite and depth_path.is_file() and conf_path.is_file():
+            meta = _meta_path(out, keys[v])
+            recorded = json.loads(meta.read_text()).get("settings") if meta.is_file() else None
+            if recorded == predictor_and_settings()[1]:
+                if not preview_path.is_file():  # deleted by hand: cheap to redo
+                    save_image(preview_path, _preview(read_pfm(depth_path)))
+                continue
         if not scene.sources[v]:
             warnings.warn(
                 f"{scene.image_paths[v]}: no source view, so no depth; skipped",
@@ -359,21 +464,29 @@ def estimate_scene_depths(
             continue
         todo.append(v)
     written: list[str] = []
+    failed: list[tuple[str, str]] = []
     if not todo:
         return written
 
-    if device is None and model is None:
-        device = _default_device()
-    predictor = DepthPredictor(weights=weights, model=model, device=device)
+    pred, sett = predictor_and_settings()
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
-        depth, conf = _predict_view(predictor, scene, v, max_size, iters)
+        try:
+            depth, conf = _predict_view(pred, scene, v, max_size, iters)
+        except (SceneFormatError, InputError, OSError) as exc:
+            failed.append((scene.names[v], str(exc)))
+            continue
         depth_path, conf_path, preview_path = _paths(out, keys[v])
-        # Depth last: its presence (with the confidence) marks the view as done.
+        # Depth last: its presence (with the confidence and the record) marks the view as done.
         save_image(preview_path, _preview(depth))
+        record = {"image": scene.names[v], "gdmvs_version": __version__, "settings": sett}
+        with atomic_write(_meta_path(out, keys[v])) as tmp:
+            tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
         write_pfm(conf_path, conf)
         write_pfm(depth_path, depth)
         written.append(scene.names[v])
+    if failed:
+        raise SceneDepthError(written, failed)
     return written
 
 
