@@ -267,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", type=int, nargs=2, default=[256, 320], metavar=("H", "W"))
     s.add_argument("--views", type=int, default=5, help="views, reference included")
     s.add_argument("--weights", help="a .safetensors file (default: the bundled weights)")
-    s.add_argument("--device", help="cpu or cuda")
+    s.add_argument("--device", help="cpu or cuda (default: cpu)")
     s.set_defaults(func=_cmd_demo)
 
     s = sub.add_parser("info", help="print a weights file's metadata and parameter count")
