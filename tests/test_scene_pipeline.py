@@ -539,3 +539,79 @@ def test_eval_cloud_perfect_for_ground_truth(tmp_path, synth, capsys):
     assert float(lines["accuracy"]) == float(lines["completeness"]) == 0.0
     assert float(lines["overall"]) == 0.0
     assert float(lines["fscore"]) == 1.0
+
+
+def test_eval_json_and_dtu_style_names(tmp_path, capsys):
+    for v in range(3):
+        write_pfm(tmp_path / "gt" / f"{v:08d}.pfm", np.full((4, 6), 2.0))
+        write_pfm(tmp_path / "pred" / f"depth_map_{v:04d}.pfm", np.full((4, 6), 2.0 + v))
+    res = evaluate_depth_maps(tmp_path / "pred", tmp_path / "gt")
+    assert list(res) == ["0", "1", "2"]
+    assert [round(r["abs_rel"], 6) for r in res.values()] == [0.0, 0.5, 1.0]
+    assert (
+        main(["eval", "--depth", str(tmp_path / "pred"), "--gt", str(tmp_path / "gt"), "--json"])
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert out["count"] == 3 and out["mean"]["abs_rel"] == pytest.approx(0.5)
+    assert out["views"]["2"]["abs_rel"] == pytest.approx(1.0)
+
+
+def test_eval_cloud_with_dtu_masks_and_outlier_discard(tmp_path, capsys):
+    from scipy.io import savemat
+
+    from gdmvs.io import write_ply
+    from gdmvs.metrics import dtu_ground_plane, dtu_observation_mask, pointcloud_metrics
+
+    g = np.random.default_rng(0)
+    gt = g.uniform(0, 10, (2000, 3))
+    pred = gt + np.array([0.0, 0.0, 0.1])
+    pred[:100] += [0.0, 0.0, 50.0]  # far outliers
+    # Observed: the voxels of x < 5 (1-unit voxels over [0, 10]^3).
+    obs = np.zeros((10, 10, 10), bool)
+    obs[:5] = True
+    savemat(
+        tmp_path / "ObsMask1_10.mat",
+        {"ObsMask": obs, "BB": np.array([[0, 0, 0], [10, 10, 10.0]]), "Res": 1.0},
+    )
+    savemat(tmp_path / "Plane1.mat", {"P": np.array([[0.0], [0.0], [1.0], [-5.0]])})  # z > 5
+    inside = dtu_observation_mask(tmp_path / "ObsMask1_10.mat")(pred)
+    np.testing.assert_array_equal(inside, (pred[:, 0] < 5) & (pred[:, 2] < 10))
+    above = dtu_ground_plane(tmp_path / "Plane1.mat")(gt)
+    np.testing.assert_array_equal(above, gt[:, 2] > 5)
+    write_ply(tmp_path / "pred.ply", pred)
+    write_ply(tmp_path / "gt.ply", gt)
+    args = [
+        "eval",
+        "--cloud",
+        str(tmp_path / "pred.ply"),
+        "--gt",
+        str(tmp_path / "gt.ply"),
+        "--json",
+    ]
+    assert (
+        main(
+            [
+                *args,
+                "--obs-mask",
+                str(tmp_path / "ObsMask1_10.mat"),
+                "--ground-plane",
+                str(tmp_path / "Plane1.mat"),
+                "--outliers",
+                "discard",
+            ]
+        )
+        == 0
+    )
+    got = json.loads(capsys.readouterr().out)
+    want = pointcloud_metrics(pred, gt, obs_mask=inside, gt_mask=above, outliers="discard")
+    assert got["accuracy"] == pytest.approx(want["accuracy"])
+    assert got["completeness"] == pytest.approx(want["completeness"])
+    # The outliers lie outside the observed box (z > 10): accuracy is at most the 0.1 offset,
+    # while capping them at 20 (no mask) costs 100 / 2000 * 20 = 1 at least.
+    assert 0.05 < got["accuracy"] <= 0.1 + 1e-9
+    # The library and the CLI share the default: no thinning.
+    assert main(args) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert plain["accuracy"] == pytest.approx(pointcloud_metrics(pred, gt)["accuracy"])
+    assert plain["accuracy"] > 1.0

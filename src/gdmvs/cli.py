@@ -172,15 +172,21 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     try:
         if args.cloud is not None:
             from gdmvs.io import read_ply
-            from gdmvs.metrics import pointcloud_metrics
+            from gdmvs.metrics import dtu_ground_plane, dtu_observation_mask, pointcloud_metrics
 
             m = pointcloud_metrics(
                 read_ply(args.cloud)["xyz"],
                 read_ply(args.gt)["xyz"],
                 downsample=args.downsample or None,
                 max_dist=args.max_dist,
+                obs_mask=dtu_observation_mask(args.obs_mask) if args.obs_mask else None,
+                gt_mask=dtu_ground_plane(args.ground_plane) if args.ground_plane else None,
+                outliers=args.outliers,
                 threshold=args.threshold,
             )
+            if args.json:
+                print(json.dumps({"cloud": args.cloud, "gt": args.gt, **m}))
+                return 0
             for k, v in m.items():
                 print(f"{k:<13} {v:.6g}")
             return 0
@@ -192,9 +198,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         rows = evaluate_depth_maps(args.depth, args.gt)
     except (OSError, ImportError) as e:
         raise _scene_errors(e) from e
+    mean = {k: float(np.mean([r[k] for r in rows.values()])) for k in DEPTH_METRIC_KEYS}
+    if args.json:
+        print(json.dumps({"views": rows, "mean": mean, "count": len(rows)}))
+        return 0
     width = max(len("mean"), *(len(k) for k in rows))
     print(f"{'view':<{width}}" + "".join(f" {k:>12}" for k in DEPTH_METRIC_KEYS))
-    mean = {k: float(np.mean([r[k] for r in rows.values()])) for k in DEPTH_METRIC_KEYS}
     for key, r in [*rows.items(), ("mean", mean)]:
         print(f"{key:<{width}}" + "".join(f" {r[k]:>12.6g}" for k in DEPTH_METRIC_KEYS))
     print(f"{len(rows)} depth maps scored")
@@ -242,12 +251,24 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         "--downsample",
         type=float,
         default=0.0,
-        help="thin the cloud to this voxel size first, scene units (DTU: 0.2; default: 0, none)",
+        help="thin the cloud to this voxel size first, scene units (DTU: 0.2; default: 0, none,"
+        " as pointcloud_metrics)",
     )
     s.add_argument(
         "--max-dist", type=float, default=20.0, help="cap on distances, scene units (DTU: 20)"
     )
-    s.add_argument("--threshold", type=float, help="also report precision/recall/F-score")
+    s.add_argument(
+        "--threshold", type=float, help="also report precision/recall/F-score (absolute distance)"
+    )
+    s.add_argument(
+        "--outliers",
+        choices=["cap", "discard"],
+        default="cap",
+        help="distances beyond --max-dist: capped, or dropped as DTU's script does",
+    )
+    s.add_argument("--obs-mask", help="DTU ObsMask<scan>_10.mat: accuracy only where observed")
+    s.add_argument("--ground-plane", help="DTU Plane<scan>.mat: completeness only above it")
+    s.add_argument("--json", action="store_true", help="print one JSON line instead of a table")
     s.set_defaults(func=_cmd_eval)
 
 

@@ -10,6 +10,7 @@ overall) with ``scipy.spatial.cKDTree``; scipy is the optional extra
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -21,6 +22,8 @@ from gdmvs.errors import InputError, InputTypeError, check_finite, check_shape
 __all__ = [
     "DEPTH_METRIC_KEYS",
     "depth_metrics",
+    "dtu_ground_plane",
+    "dtu_observation_mask",
     "epipolar_epe",
     "pointcloud_metrics",
     "voxel_downsample",
@@ -337,11 +340,64 @@ def _mean_distance(d: np.ndarray, max_dist: float, outliers: str) -> float:
     return float(kept.mean()) if len(kept) else float(max_dist)
 
 
+def dtu_observation_mask(path: str | os.PathLike[str]) -> Callable[[np.ndarray], np.ndarray]:
+    """The DTU evaluation's observation mask (``ObsMask<scan>_10.mat``) as a point mask.
+
+    The file holds a boolean voxel grid ``ObsMask``, its bounding box ``BB``
+    (``2 x 3``, min and max corners) and voxel size ``Res``; a point counts
+    for accuracy when it falls in an observed voxel, as in DTU's script.
+
+    Args:
+        path: the ``.mat`` file.
+
+    Returns:
+        ``f(xyz (N, 3)) -> bool (N,)``, for ``pointcloud_metrics(obs_mask=...)``.
+    """
+    from scipy.io import loadmat
+
+    m = loadmat(os.fspath(path))
+    grid = np.asarray(m["ObsMask"]).astype(bool)
+    lo = np.asarray(m["BB"], np.float64).reshape(2, 3)[0]
+    res = float(np.asarray(m["Res"]).reshape(-1)[0])
+
+    def inside(xyz: np.ndarray) -> np.ndarray:
+        idx = np.floor((np.asarray(xyz, np.float64) - lo) / res).astype(np.int64)
+        ok = ((idx >= 0) & (idx < grid.shape)).all(axis=1)
+        out = np.zeros(len(idx), bool)
+        out[ok] = grid[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
+        return out
+
+    return inside
+
+
+def dtu_ground_plane(path: str | os.PathLike[str]) -> Callable[[np.ndarray], np.ndarray]:
+    """The DTU evaluation's ground plane (``Plane<scan>.mat``, ``P`` of 4) as a point mask.
+
+    Ground-truth points count for completeness when ``[x, y, z, 1] . P > 0``
+    (above the table), as in DTU's script.
+
+    Args:
+        path: the ``.mat`` file.
+
+    Returns:
+        ``f(xyz (N, 3)) -> bool (N,)``, for ``pointcloud_metrics(gt_mask=...)``.
+    """
+    from scipy.io import loadmat
+
+    P = np.asarray(loadmat(os.fspath(path))["P"], np.float64).reshape(4)
+
+    def above(xyz: np.ndarray) -> np.ndarray:
+        x = np.asarray(xyz, np.float64)
+        return np.asarray(x @ P[:3] + P[3] > 0)
+
+    return above
+
+
 def pointcloud_metrics(
     pred_xyz: ArrayLike,
     gt_xyz: ArrayLike,
     *,
-    downsample: float | None = 0.2,
+    downsample: float | None = None,
     max_dist: float = 20.0,
     obs_mask: PointMask | None = None,
     gt_mask: PointMask | None = None,
@@ -365,7 +421,8 @@ def pointcloud_metrics(
         pred_xyz: ``(N, 3)`` predicted points.
         gt_xyz: ``(M, 3)`` ground-truth points.
         downsample: voxel edge for thinning the prediction, in scene units
-            (DTU: 0.2 mm); ``None`` keeps every point.
+            (DTU: 0.2 mm); ``None`` (the default, as ``gdmvs eval``'s) keeps
+            every point.
         max_dist: distance cap (or outlier limit), scene units (DTU: 20 mm).
         obs_mask: which prediction points count for accuracy: a bool array,
             one per point of ``pred_xyz`` (before thinning), or a callable

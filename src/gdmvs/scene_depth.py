@@ -32,6 +32,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import warnings
 from pathlib import Path, PurePosixPath
 
@@ -674,13 +675,32 @@ def _pfm_files(root: Path) -> dict[str, Path]:
     return {p.relative_to(root).with_suffix("").as_posix(): p for p in sorted(root.rglob("*.pfm"))}
 
 
+def _by_index(files: dict[str, Path]) -> dict[str, Path] | None:
+    """Files keyed by the integer that ends their name (``depth_map_0003`` -> ``3``).
+
+    ``None`` when some name has no trailing integer or two names share one.
+    """
+    out: dict[str, Path] = {}
+    for key, path in files.items():
+        m = re.search(r"(\d+)$", PurePosixPath(key).name)
+        if m is None:
+            return None
+        index = str(int(m.group(1)))
+        if index in out:
+            return None
+        out[index] = path
+    return out
+
+
 def evaluate_depth_maps(
     pred_dir: str | os.PathLike[str], gt_dir: str | os.PathLike[str]
 ) -> dict[str, dict[str, float]]:
     """Score a folder of depth maps against a ground-truth folder, file by file.
 
     Files are matched by their path without extension (``<key>.pfm``,
-    sub-folders included); ``pred_dir`` may also be an output folder of
+    sub-folders included); when no name matches, by the integer that ends
+    each name, so DTU-style ``depth_map_0003.pfm`` meets ``00000003.pfm``
+    (keys are then the view indices, ``"3"``). ``pred_dir`` may also be an output folder of
     :func:`estimate_scene_depths` (its ``depth/`` is used). A prediction of
     another size than its ground truth is resized to it (nearest). Ground
     truth without a prediction is left out (the caller can compare counts).
@@ -711,6 +731,12 @@ def evaluate_depth_maps(
         raise FileNotFoundError(f"{os.fspath(gt_root)}: no such ground-truth folder")
     preds, gts = _pfm_files(pred_root), _pfm_files(gt_root)
     common = sorted(set(preds) & set(gts))
+    if not common:
+        # DTU-style names: depth_map_0003.pfm against 00000003.pfm, by the view index.
+        p_idx, g_idx = _by_index(preds), _by_index(gts)
+        if p_idx is not None and g_idx is not None:
+            preds, gts = p_idx, g_idx
+            common = sorted(set(preds) & set(gts), key=int)
     if not common:
         raise SceneFormatError(
             pred_root, f"no .pfm file here has a namesake in {os.fspath(gt_root)}"
