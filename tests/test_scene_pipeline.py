@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +23,7 @@ from gdmvs.io import (
     load_scene,
     read_pfm,
     read_ply,
+    save_image,
     write_colmap_text,
     write_mvsnet_scene,
     write_pfm,
@@ -175,9 +177,13 @@ def test_every_view_gets_depth_confidence_and_preview(scene, tmp_path, weights):
         depth = read_pfm(out / "depth" / f"{key}.pfm")
         conf = read_pfm(out / "confidence" / f"{key}.pfm")
         preview = load_image(out / "preview" / f"{key}.png")
-        assert depth.shape == conf.shape == (H, W)
+        mask = load_image(out / "mask" / f"{key}.png")[..., 0]
+        assert depth.shape == conf.shape == mask.shape == (H, W)
         assert preview.shape == (H, W, 3)
-        assert np.isfinite(depth).all() and (depth > 0).all()
+        seen = mask == 255
+        assert set(np.unique(mask)) <= {0, 255} and seen.mean() > 0.5
+        # Validity travels with the depth: positive where seen, 0 where no source sees.
+        assert np.isfinite(depth).all() and (depth[seen] > 0).all() and (depth[~seen] == 0).all()
         assert ((conf >= 0) & (conf <= 1)).all()
     assert not [p for p in out.rglob("*") if ".tmp" in p.name]
 
@@ -615,3 +621,98 @@ def test_eval_cloud_with_dtu_masks_and_outlier_discard(tmp_path, capsys):
     plain = json.loads(capsys.readouterr().out)
     assert plain["accuracy"] == pytest.approx(pointcloud_metrics(pred, gt)["accuracy"])
     assert plain["accuracy"] > 1.0
+
+
+def _gt_output(root: Path, scene_dir: Path, synth) -> Path:
+    """An output folder as `gdmvs depth` writes it, holding the ground-truth depth."""
+    for v, name in enumerate(load_scene(scene_dir).names):
+        key = view_key(name)
+        write_pfm(root / "depth" / f"{key}.pfm", synth.depths[v].numpy())
+        write_pfm(root / "confidence" / f"{key}.pfm", np.ones((H, W), np.float32))
+    return root
+
+
+def test_colmap_arrays_round_trip_in_colmaps_layout(tmp_path):
+    from gdmvs.scene_depth import read_colmap_array, write_colmap_array
+
+    a = np.random.default_rng(0).random((5, 7, 3)).astype(np.float32)
+    write_colmap_array(tmp_path / "a.bin", a)
+    raw = (tmp_path / "a.bin").read_bytes()
+    assert raw.startswith(b"7&5&3&")
+    # Column fastest, then row, then channel (COLMAP's Mat layout).
+    body = np.frombuffer(raw[len(b"7&5&3&") :], "<f4")
+    assert body[1] == a[0, 1, 0] and body[7] == a[1, 0, 0] and body[35] == a[0, 0, 1]
+    np.testing.assert_array_equal(read_colmap_array(tmp_path / "a.bin"), a)
+    write_colmap_array(tmp_path / "d.bin", a[..., 0])
+    np.testing.assert_array_equal(read_colmap_array(tmp_path / "d.bin"), a[..., 0])
+
+
+def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth):
+    from gdmvs.io import read_colmap_model
+    from gdmvs.scene_depth import read_colmap_array, write_colmap_workspace
+
+    scene_dir = make_scene(tmp_path / "mvsnet", synth, "mvsnet")
+    out = _gt_output(tmp_path / "out", scene_dir, synth)
+    # One pixel no source sees, one of low confidence: both become 0 in the workspace.
+    mask = np.full((H, W), 255, np.uint8)
+    mask[3, 4] = 0
+    save_image(out / "mask" / "00000000.png", mask)
+    conf = np.ones((H, W), np.float32)
+    conf[5, 6] = 0.1
+    write_pfm(out / "confidence" / "00000001.pfm", conf)
+    ws = tmp_path / "ws"
+    names = write_colmap_workspace(scene_dir, out, ws, min_confidence=0.5)
+    assert names == [f"{v:08d}.png" for v in range(V)]
+    for v, name in enumerate(names):
+        d = read_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin")
+        n = read_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin")
+        assert d.shape == (H, W) and n.shape == (H, W, 3)
+        want = synth.depths[v].numpy().copy()
+        if v == 0:
+            want[3, 4] = 0
+        if v == 1:
+            want[5, 6] = 0
+        np.testing.assert_array_equal(d, want)
+        length = np.linalg.norm(n, axis=-1)
+        assert np.allclose(length[d > 0][length[d > 0] > 0], 1, atol=1e-5)
+        assert (ws / "images" / name).read_bytes() == (scene_dir / "images" / name).read_bytes()
+    model = read_colmap_model(ws / "sparse")
+    # The workspace's cameras follow COLMAP's dense code (integer pixel coordinates), so
+    # the sparse reader, which undoes COLMAP's +0.5, sees principal points 0.5 lower.
+    K = synth.K.double().numpy().copy()
+    K[:, :2, 2] -= 0.5
+    np.testing.assert_allclose(model.K, K, atol=1e-6)
+    np.testing.assert_allclose(model.poses, synth.poses.double().numpy(), atol=1e-5)
+    assert (ws / "stereo" / "fusion.cfg").read_text().split() == names
+
+    colmap = shutil.which("colmap")
+    if colmap is None:
+        pytest.skip("the colmap program is not installed: the fusion half is not run")
+    fused = tmp_path / "fused.ply"
+    run = subprocess.run(
+        [
+            colmap,
+            "stereo_fusion",
+            "--workspace_path",
+            str(ws),
+            "--workspace_format",
+            "COLMAP",
+            "--input_type",
+            "geometric",
+            "--output_path",
+            str(fused),
+            "--StereoFusion.min_num_pixels",
+            "3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    cloud = read_ply(fused)["xyz"]
+    assert len(cloud) > 1000
+    m = pointcloud_metrics(cloud, _world_points(synth, 1), threshold=0.01)
+    # Ground-truth depth in, so COLMAP's fused points lie on the true surface, up to its
+    # fusion's own 1% depth tolerance (depths here are about 4). With COLMAP's sparse
+    # +0.5 principal point in the workspace, accuracy was 0.022 and precision 0.05.
+    assert m["accuracy"] < 0.01 and m["precision"] > 0.7

@@ -55,26 +55,31 @@ class DepthResult:
             then fine, each upsampled to the input resolution; else empty.
         scale: the scene scale (mean reference-source baseline) the network
             ran in, ``()`` or ``(B,)``.
+        seen: bool, ``True`` where some source sees the pixel's match; elsewhere
+            the depth is a fill-in that no source supports.
     """
 
     depth: Tensor
     confidence: Tensor
     iterations: tuple[Tensor, ...]
     scale: Tensor
+    seen: Tensor | None = None
 
     def to_numpy(self) -> dict[str, np.ndarray]:
         """The result as float32 numpy arrays (on the CPU).
 
         Returns:
             ``depth`` and ``confidence`` ``(H, W)`` / ``(B, H, W)``, ``scale``,
-            and, when iterations were asked for, ``iterations`` stacked as
-            ``(T, H, W)`` / ``(T, B, H, W)``.
+            ``seen`` (bool), and, when iterations were asked for,
+            ``iterations`` stacked as ``(T, H, W)`` / ``(T, B, H, W)``.
         """
         out = {
             "depth": self.depth.detach().float().cpu().numpy(),
             "confidence": self.confidence.detach().float().cpu().numpy(),
             "scale": self.scale.detach().float().cpu().numpy(),
         }
+        if self.seen is not None:
+            out["seen"] = self.seen.detach().cpu().numpy()
         if self.iterations:
             out["iterations"] = torch.stack(self.iterations).detach().float().cpu().numpy()
         return out
@@ -517,11 +522,12 @@ class DepthPredictor:
                 for d in out.coarse_depths
             ]
             its = tuple(ups + list(out.fine_depths))
-        depth, conf, scale = out.depth, out.confidence, out.scale
+        depth, conf, scale, seen = out.depth, out.confidence, out.scale, out.seen
+        assert seen is not None
         if not batched:
-            depth, conf, scale = depth[0], conf[0], scale[0]
+            depth, conf, scale, seen = depth[0], conf[0], scale[0], seen[0]
             its = tuple(d[0] for d in its)
-        return DepthResult(depth=depth, confidence=conf, iterations=its, scale=scale)
+        return DepthResult(depth=depth, confidence=conf, iterations=its, scale=scale, seen=seen)
 
 
 def estimate_depth(

@@ -119,7 +119,7 @@ def _parse_shard(text: str) -> tuple[int, int]:
 
 
 def _cmd_depth(args: argparse.Namespace) -> int:
-    from gdmvs.scene_depth import SceneDepthError, estimate_scene_depths
+    from gdmvs.scene_depth import SceneDepthError, estimate_scene_depths, write_colmap_workspace
 
     try:
         written = estimate_scene_depths(
@@ -135,6 +135,11 @@ def _cmd_depth(args: argparse.Namespace) -> int:
             iters=None if args.iters is None else (args.iters[0], args.iters[1]),
             overwrite=args.overwrite,
         )
+        if args.colmap_workspace:
+            write_colmap_workspace(
+                args.scene, args.out, args.colmap_workspace, min_confidence=args.min_confidence
+            )
+            print(f"wrote a COLMAP dense workspace to {args.colmap_workspace}")
     except SceneDepthError as e:
         print(f"wrote {len(e.written)} depth maps to {Path(args.out) / 'depth'}")
         print(f"gdmvs depth: {e}", file=sys.stderr)
@@ -225,6 +230,16 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     )
     s.add_argument("--iters", type=int, nargs=2, metavar=("COARSE", "FINE"))
     s.add_argument("--overwrite", action="store_true", help="redo every view, whatever exists")
+    s.add_argument(
+        "--colmap-workspace",
+        metavar="DIR",
+        help="also lay the depth out as a COLMAP dense workspace (for colmap stereo_fusion)",
+    )
+    s.add_argument(
+        "--min-confidence",
+        type=float,
+        help="with --colmap-workspace: zero the depth below this confidence",
+    )
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_cmd_depth)
 

@@ -71,6 +71,9 @@ class ModelOutput:
         scale: ``(B,)`` the scene scale the network ran in.
         search: with ``init="search"``, the correlations and the depths they
             were taken at (for the training loss); else ``None``.
+        seen: ``(B, H, W)`` bool: some source sees the pixel's match (the fine
+            stage's last fusion, at the nearest 1/4 pixel); elsewhere the depth
+            is a fill-in no source supports.
     """
 
     depth: Tensor
@@ -81,6 +84,7 @@ class ModelOutput:
     init_depth: Tensor
     scale: Tensor
     search: InitSearch | None = None
+    seen: Tensor | None = None
 
 
 @dataclass
@@ -146,6 +150,15 @@ def fuse_sources(
     seen = ok.any(1)
     inv = torch.where(seen, inv, 1.0 / prev)
     return 1.0 / inv, inv, weight, seen
+
+
+def _seen(st: _Stage, lam: Tensor) -> Tensor:
+    """``(B, N)``: some source has the pixel's match inside its image (and in front)."""
+    h, w = st.size
+    match = st.lines.origin + lam.unsqueeze(-1) * st.lines.direction
+    inside = (match[..., 0] >= -0.5) & (match[..., 0] <= w - 0.5)
+    inside &= (match[..., 1] >= -0.5) & (match[..., 1] <= h - 0.5)
+    return (inside & st.valid).any(1)
 
 
 def pose_static(ref_T_src: Tensor, N: int) -> Tensor:
@@ -364,15 +377,20 @@ class GDPoseMVS(nn.Module):
                 s = scale[:, None, None, None]
                 search = InitSearch(logits, d_samples * s, init.valid, st_c.size)
 
-        coarse_up, _, _ = self._stage(
+        coarse_up, _, _, _ = self._stage(
             self.coarse, cfg.coarse, st_c, f16, c16, depth0, ref_T_src, n_c, every
         )
         with _fp32(images):
             st_f = self._geometry(K, src_T_ref, 4, Hp // 4, Wp // 4)
         depth_c = coarse_up[-1].detach().reshape(B, -1)
-        fine_up, fine_hidden, mask = self._stage(
+        fine_up, fine_hidden, mask, seen = self._stage(
             self.fine, cfg.fine, st_f, f4, c4, depth_c, ref_T_src, n_f, every
         )
+        rows = (torch.arange(H, device=seen.device) + 2) // 4  # nearest 1/4 pixel: 4 j
+        cols = (torch.arange(W, device=seen.device) + 2) // 4
+        seen_full = seen.reshape(B, *st_f.size)[:, rows.clamp_max(st_f.size[0] - 1)][
+            :, :, cols.clamp_max(st_f.size[1] - 1)
+        ]
         conf = self.fine.update.confidence(fine_hidden)
         conf = convex_upsample(conf, mask, 4) if mask is not None else stride_upsample(conf, 4)
         conf_logits = conf[:, 0, :H, :W].float()
@@ -388,6 +406,7 @@ class GDPoseMVS(nn.Module):
             init_depth=(depth0.reshape(B, *st_c.size) * s)[:, :h16, :w16],
             scale=scale,
             search=search,
+            seen=seen_full,
         )
 
     def _geometry(self, K: Tensor, src_T_ref: Tensor, stride: int, h: int, w: int) -> _Stage:
@@ -417,8 +436,13 @@ class GDPoseMVS(nn.Module):
         ref_T_src: Tensor,
         iters: int,
         every: bool,
-    ) -> tuple[list[Tensor], Tensor, Tensor | None]:
-        """Run one stage; returns x4-upsampled depths, the fused hidden state and the last mask."""
+    ) -> tuple[list[Tensor], Tensor, Tensor | None, Tensor]:
+        """Run one stage.
+
+        Returns:
+            The x4-upsampled depths, the fused hidden state, the last upsampling
+            mask and ``(B, N)`` whether some source sees each pixel.
+        """
         B, S = ref_T_src.shape[:2]
         h, w = st.size
         N = h * w
@@ -441,6 +465,7 @@ class GDPoseMVS(nn.Module):
         outputs: list[Tensor] = []
         mask: Tensor | None = None
         fused_h = torch.tanh(hid)
+        lam_new = lam0
         for k in range(iters):
             # Positions and cost (float32 geometry).
             with _fp32(feats):
@@ -485,4 +510,4 @@ class GDPoseMVS(nn.Module):
         if iters == 0:
             up = stride_upsample(1.0 / depth.reshape(B, 1, h, w).float(), 4)
             outputs.append(1.0 / up[:, 0])
-        return outputs, fused_h, mask
+        return outputs, fused_h, mask, _seen(st, lam_new)

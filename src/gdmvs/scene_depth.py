@@ -3,10 +3,16 @@
 :func:`estimate_scene_depths` runs the network on every view of an MVSNet or
 COLMAP scene (see :func:`gdmvs.io.load_scene`) and writes, per view::
 
-    OUT/depth/<key>.pfm        metric depth, at the image's own resolution
+    OUT/depth/<key>.pfm        metric depth, at the image's own resolution; 0 where no source sees
     OUT/confidence/<key>.pfm   confidence in [0, 1], same size
+    OUT/mask/<key>.png         255 where some source sees the pixel, 0 elsewhere
     OUT/preview/<key>.png      inverse depth, colour-mapped (turbo)
     OUT/meta/<key>.json        what made them: weights hash, max size, iterations, sources
+
+:func:`write_colmap_workspace` turns such a folder into a COLMAP dense
+workspace (``images/``, ``sparse/``, ``stereo/depth_maps/*.geometric.bin``
+and normal maps), which ``colmap stereo_fusion``, ``poisson_mesher`` and
+``delaunay_mesher`` read.
 
 where ``<key>`` is the image name without its extension (``00000003`` for
 ``images/00000003.jpg``; a name in a sub-folder keeps it: ``cam1/img7``).
@@ -69,11 +75,20 @@ __all__ = [
     "estimate_scene_depths",
     "evaluate_depth_maps",
     "fuse_scene",
+    "read_colmap_array",
     "shard_views",
     "view_key",
+    "write_colmap_array",
+    "write_colmap_workspace",
 ]
 
-DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR = "depth", "confidence", "preview", "meta"
+DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR = (
+    "depth",
+    "confidence",
+    "preview",
+    "meta",
+    "mask",
+)
 """Sub-folders of an output folder of :func:`estimate_scene_depths`."""
 
 
@@ -246,8 +261,8 @@ def _predict_view(
     ref: int,
     max_size: int | None,
     iters: tuple[int, int] | None,
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Depth and confidence ``(H, W)`` of one reference view at its image's resolution."""
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+    """Depth, confidence and "seen" ``(H, W)`` of one reference view at its image's resolution."""
     ref_image = load_image(scene.image_paths[ref])
     _check_camera_fits(scene, ref, ref_image.shape[:2])
     h0, w0 = ref_image.shape[:2]
@@ -283,12 +298,15 @@ def _predict_view(
     del images
     depth = res.depth.detach().to("cpu", torch.float32)
     conf = res.confidence.detach().to("cpu", torch.float32)
+    assert res.seen is not None
+    seen = res.seen.detach().cpu().numpy()
     if depth.shape != (h0, w0):
         # Interpolate inverse depth: it is what the network regresses, and it
         # keeps depth discontinuities from producing far-away mixtures.
         depth = 1.0 / _to_size(1.0 / depth, (h0, w0))
         conf = _to_size(conf, (h0, w0)).clamp(0.0, 1.0)
-    return depth.numpy(), conf.numpy()
+        seen = resize_with_intrinsics(seen, np.eye(3), (h0, w0), "nearest")[0]
+    return depth.numpy(), conf.numpy(), seen
 
 
 def _paths(out: Path, key: str) -> tuple[Path, Path, Path]:
@@ -303,6 +321,10 @@ def _meta_path(out: Path, key: str) -> Path:
     return out / META_DIR / f"{key}.json"
 
 
+def _mask_path(out: Path, key: str) -> Path:
+    return out / MASK_DIR / f"{key}.png"
+
+
 def _weights_hash(model: GDPoseMVS) -> str:
     """SHA-256 of the model's configuration and parameters (what the depth depends on)."""
     h = hashlib.sha256(model.config.to_json().encode())
@@ -314,7 +336,7 @@ def _weights_hash(model: GDPoseMVS) -> str:
 
 def _remove_stale_temporaries(out: Path, keys: list[str]) -> None:
     """Delete the temporary files a killed run left for these views (``atomic_write`` names)."""
-    for folder in (DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR):
+    for folder in (DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR):
         for key in keys:
             parent = (out / folder / key).parent
             if not parent.is_dir():
@@ -348,8 +370,9 @@ def estimate_scene_depths(
     reference image's resolution ``(H, W)`` and written atomically:
     ``out_dir/depth/<key>.pfm`` (float32 metric depth), ``out_dir/confidence/
     <key>.pfm`` (float32 in [0, 1]) and ``out_dir/preview/<key>.png`` (RGB
-    uint8) and ``out_dir/meta/<key>.json`` (the weights' SHA-256, ``max_size``,
-    ``iters`` and ``num_src`` that made them), with ``<key>`` from
+    uint8), ``out_dir/mask/<key>.png`` (255 where some source sees the
+    pixel; the depth is 0 elsewhere) and ``out_dir/meta/<key>.json`` (the
+    weights' SHA-256, ``max_size``, ``iters`` and ``num_src`` that made them), with ``<key>`` from
     :func:`view_key`. Views whose depth and confidence exist with a record of
     the same settings are skipped, so an interrupted run resumes; other
     settings redo them. Views without any source are skipped with a warning. A
@@ -473,13 +496,15 @@ def estimate_scene_depths(
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
         try:
-            depth, conf = _predict_view(pred, scene, v, max_size, iters)
+            depth, conf, seen = _predict_view(pred, scene, v, max_size, iters)
         except (SceneFormatError, InputError, OSError) as exc:
             failed.append((scene.names[v], str(exc)))
             continue
+        depth = np.where(seen, depth, 0.0).astype(np.float32)  # no source, no depth
         depth_path, conf_path, preview_path = _paths(out, keys[v])
         # Depth last: its presence (with the confidence and the record) marks the view as done.
         save_image(preview_path, _preview(depth))
+        save_image(_mask_path(out, keys[v]), np.where(seen, 255, 0).astype(np.uint8))
         record = {"image": scene.names[v], "gdmvs_version": __version__, "settings": sett}
         with atomic_write(_meta_path(out, keys[v])) as tmp:
             tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
@@ -489,6 +514,176 @@ def estimate_scene_depths(
     if failed:
         raise SceneDepthError(written, failed)
     return written
+
+
+# --------------------------------------------------------------------------- #
+# COLMAP dense workspace
+# --------------------------------------------------------------------------- #
+
+
+def write_colmap_array(path: str | os.PathLike[str], array: npt.ArrayLike) -> None:
+    """Write a COLMAP dense array (``<name>.geometric.bin``), atomically.
+
+    COLMAP's format: the text header ``width&height&channels&``, then the
+    float32 values little-endian with the column index fastest, then the row,
+    then the channel.
+
+    Args:
+        path: the file.
+        array: ``(H, W)`` or ``(H, W, C)``.
+
+    Example:
+        >>> import tempfile
+        >>> f = Path(tempfile.mkdtemp()) / "a.bin"
+        >>> write_colmap_array(f, np.arange(6.0).reshape(2, 3))
+        >>> f.read_bytes()[:6], read_colmap_array(f).tolist()
+        (b'3&2&1&', [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]])
+    """
+    a = np.asarray(array, dtype="<f4")
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.ndim != 3:
+        raise InputError("array", "(H, W) or (H, W, C)", str(a.shape))
+    h, w, c = a.shape
+    with atomic_write(path) as tmp, tmp.open("wb") as f:
+        f.write(f"{w}&{h}&{c}&".encode())
+        f.write(np.ascontiguousarray(a.transpose(2, 0, 1)).tobytes())
+
+
+def read_colmap_array(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read a COLMAP dense array: ``(H, W)`` for one channel, else ``(H, W, C)`` float32."""
+    data = Path(path).read_bytes()
+    head: list[bytes] = []
+    pos = 0
+    for _ in range(3):
+        end = data.index(b"&", pos)
+        head.append(data[pos:end])
+        pos = end + 1
+    w, h, c = (int(x) for x in head)
+    a = np.frombuffer(data, dtype="<f4", offset=pos)
+    if a.size != w * h * c:
+        raise SceneFormatError(path, f"{a.size} values for a {w}x{h}x{c} array")
+    out: np.ndarray = a.reshape(c, h, w).transpose(1, 2, 0).astype(np.float32)
+    return out[..., 0] if c == 1 else out
+
+
+def _normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Unit normals ``(H, W, 3)`` in camera axes, facing the camera; 0 where depth is 0."""
+    h, w = depth.shape
+    v, u = np.meshgrid(
+        np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij"
+    )
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    X = rays * depth[..., None]
+    dx = np.zeros_like(X)
+    dy = np.zeros_like(X)
+    dx[:, 1:-1] = X[:, 2:] - X[:, :-2]
+    dy[1:-1] = X[2:] - X[:-2]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(norm > 0, n / np.maximum(norm, 1e-300), 0.0)
+    n = np.where((n * X).sum(-1, keepdims=True) > 0, -n, n)  # towards the camera
+    valid = depth > 0
+    return np.where(valid[..., None], n, 0.0).astype(np.float32)
+
+
+def _sample_points(
+    depth: np.ndarray, K: np.ndarray, pose: np.ndarray, count: int = 400
+) -> np.ndarray:
+    """About ``count`` world points ``(P, 3)`` back-projected from a grid of valid pixels."""
+    h, w = depth.shape
+    step = max(1, int(np.sqrt(h * w / count)))
+    v, u = np.mgrid[step // 2 : h : step, step // 2 : w : step]
+    d = depth[v, u].astype(np.float64)
+    keep = d > 0
+    pix = np.stack([u[keep], v[keep], np.ones(int(keep.sum()))], -1).astype(np.float64)
+    cam = (pix @ np.linalg.inv(K).T) * d[keep][:, None]
+    R, t = pose[:3, :3], pose[:3, 3]
+    return np.asarray((cam - t) @ R)  # R^T (x - t)
+
+
+def write_colmap_workspace(
+    scene_dir: str | os.PathLike[str],
+    depth_dir: str | os.PathLike[str],
+    workspace: str | os.PathLike[str],
+    *,
+    format: SceneFormat | None = None,
+    min_confidence: float | None = None,
+) -> list[str]:
+    """Lay out a scene and its gdmvs depth maps as a COLMAP dense workspace.
+
+    Writes ``workspace/images/`` (copies of the scene's images),
+    ``workspace/sparse/`` (a text model of the scene's cameras, with points
+    back-projected from the depth so COLMAP can tell which images overlap,
+    :func:`gdmvs.io.write_colmap_text`), ``workspace/stereo/depth_maps/
+    <name>.geometric.bin`` (depth, 0 where no source sees the pixel or the
+    confidence is below ``min_confidence``), ``stereo/normal_maps/
+    <name>.geometric.bin`` (normals from the depth, in camera axes) and
+    ``stereo/fusion.cfg`` / ``patch-match.cfg`` (the image list). Then, e.g.,
+    ``colmap stereo_fusion --workspace_path WS --input_type geometric
+    --output_path fused.ply``.
+
+    Args:
+        scene_dir: the scene :func:`estimate_scene_depths` ran on.
+        depth_dir: its output folder (``depth/``, ``confidence/``, ``mask/``).
+        workspace: the workspace folder to write.
+        format: the scene's format, ``None`` detects it.
+        min_confidence: also drop pixels below this confidence.
+
+    Returns:
+        The image names written (those with a depth map).
+    """
+    import shutil
+
+    from gdmvs.io import write_colmap_text
+
+    scene = load_scene(scene_dir, format=format)
+    root, _ = _depth_folder(depth_dir)
+    out_root = root.parent if root.name == DEPTH_DIR else root
+    ws = Path(workspace)
+    keys = _scene_keys(scene)
+    sizes, names, points = [], [], []
+    for v, key in enumerate(keys):
+        depth_path = root / f"{key}.pfm"
+        if not depth_path.is_file():
+            continue
+        depth = read_pfm(depth_path).astype(np.float32)
+        mask_path = _mask_path(out_root, key)
+        if mask_path.is_file():
+            depth = np.where(load_image(mask_path)[..., 0] > 127, depth, 0.0)
+        conf_path = out_root / CONFIDENCE_DIR / f"{key}.pfm"
+        if min_confidence is not None and conf_path.is_file():
+            depth = np.where(read_pfm(conf_path) >= min_confidence, depth, 0.0)
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+        name = scene.names[v]
+        write_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", depth)
+        normals = _normals_from_depth(depth, np.asarray(scene.K[v]))
+        write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
+        dest = ws / "images" / name
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(scene.image_paths[v], dest)
+        sizes.append(depth.shape)
+        names.append(name)
+        points.append(_sample_points(depth, np.asarray(scene.K[v]), np.asarray(scene.poses[v])))
+    if not names:
+        raise SceneFormatError(root, "no depth map of this scene's views")
+    index = [scene.names.index(n) for n in names]
+    # COLMAP picks each image's neighbours by the 3D points they share, so the sparse
+    # model gets a few hundred points per view, back-projected from the depth.
+    write_colmap_text(
+        ws / "sparse",
+        names,
+        scene.K[index],
+        scene.poses[index],
+        np.concatenate(points),
+        image_size=sizes,
+        pixel_offset=0.0,  # COLMAP's dense code reads depth pixel (col, row) at (col, row)
+    )
+    for cfg in ("fusion.cfg", "patch-match.cfg"):
+        lines = names if cfg == "fusion.cfg" else [x for n in names for x in (n, "__auto__, 20")]
+        with atomic_write(ws / "stereo" / cfg) as tmp:
+            tmp.write_text("\n".join(lines) + "\n")
+    return names
 
 
 # --------------------------------------------------------------------------- #

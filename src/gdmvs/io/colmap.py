@@ -320,6 +320,7 @@ def write_colmap_text(
     observations: Sequence[Sequence[int]] | None = None,
     *,
     image_size: tuple[int, int] | Sequence[tuple[int, int]] | None = None,
+    pixel_offset: float = COLMAP_PIXEL_OFFSET,
 ) -> None:
     """Write a COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``).
 
@@ -337,6 +338,9 @@ def write_colmap_text(
             every view where the point is in front and inside the image.
         image_size: ``(H, W)`` shared or per view; by default
             ``(round(2 cy + 1), round(2 cx + 1))`` of each ``K``.
+        pixel_offset: added to the principal point: COLMAP's sparse convention
+            by default; 0 for a dense workspace, whose depth maps COLMAP
+            back-projects at integer pixel coordinates.
 
     Raises:
         InputError: on inconsistent counts, bad names or shapes, or an
@@ -382,7 +386,7 @@ def write_colmap_text(
     cam = np.einsum("vij,pj->vpi", P[:, :3, :3], X) + P[:, None, :3, 3]
     z = cam[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.einsum("vij,vpj->vpi", Ks, cam)[..., :2] / z[..., None] + COLMAP_PIXEL_OFFSET
+        uv = np.einsum("vij,vpj->vpi", Ks, cam)[..., :2] / z[..., None] + pixel_offset
     if observations is None:
         hw = np.asarray(sizes, dtype=np.float64)[:, None, :]
         inside = (uv[..., 0] >= 0) & (uv[..., 0] <= hw[..., 1]) & (uv[..., 1] >= 0)
@@ -416,7 +420,7 @@ def write_colmap_text(
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
     ]
     for i, (k, (h, w)) in enumerate(zip(Ks, sizes, strict=True)):
-        params = [k[0, 0], k[1, 1], k[0, 2] + COLMAP_PIXEL_OFFSET, k[1, 2] + COLMAP_PIXEL_OFFSET]
+        params = [k[0, 0], k[1, 1], k[0, 2] + pixel_offset, k[1, 2] + pixel_offset]
         cam_lines.append(f"{i + 1} PINHOLE {w} {h} " + " ".join(fmt_float(x) for x in params))
     img_lines = [
         "# Image list with two lines of data per image:",
