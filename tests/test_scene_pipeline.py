@@ -716,3 +716,73 @@ def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth):
     # fusion's own 1% depth tolerance (depths here are about 4). With COLMAP's sparse
     # +0.5 principal point in the workspace, accuracy was 0.022 and precision 0.05.
     assert m["accuracy"] < 0.01 and m["precision"] > 0.7
+
+
+@pytest.mark.slow
+def test_from_photos_to_a_cloud_through_colmap_sfm(tmp_path):
+    """The quickstart's path: COLMAP SfM on the CPU, undistortion, gdmvs depth, gdmvs fuse."""
+    colmap = shutil.which("colmap")
+    if colmap is None:
+        pytest.skip("the colmap program is not installed")
+    s = render_scene(11, 240, 320, num_views=8, rig="ring", photo_textures=True)
+    photos = tmp_path / "photos"
+    for v in range(8):
+        save_image(photos / f"img_{v}.png", _images(s)[v])
+    env = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
+    db, sparse, dense = tmp_path / "db.db", tmp_path / "sparse", tmp_path / "dense"
+    sparse.mkdir()
+    steps = [
+        [
+            "feature_extractor",
+            "--database_path",
+            db,
+            "--image_path",
+            photos,
+            "--ImageReader.single_camera",
+            "1",
+            "--ImageReader.camera_model",
+            "PINHOLE",  # rendered images have no distortion, so undistortion keeps their size
+            "--SiftExtraction.use_gpu",
+            "0",
+        ],
+        ["exhaustive_matcher", "--database_path", db, "--SiftMatching.use_gpu", "0"],
+        ["mapper", "--database_path", db, "--image_path", photos, "--output_path", sparse],
+        [
+            "image_undistorter",
+            "--image_path",
+            photos,
+            "--input_path",
+            sparse / "0",
+            "--output_path",
+            dense,
+            "--output_type",
+            "COLMAP",
+        ],
+    ]
+    for step in steps:
+        run = subprocess.run([colmap, *map(str, step)], capture_output=True, text=True, env=env)
+        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    out = tmp_path / "gdmvs"
+    assert main(["depth", str(dense), "--out", str(out), "--device", "cpu", "--no-progress"]) == 0
+    assert (
+        main(["fuse", str(dense), str(out), "--out", str(tmp_path / "cloud.ply"), "--no-progress"])
+        == 0
+    )
+    assert len(read_ply(tmp_path / "cloud.ply")["xyz"]) > 1000
+    # SfM fixes the scene up to a similarity: align one global scale, then compare.
+    names = load_scene(dense).names
+    ratios, preds, gts = [], [], []
+    for name in names:
+        v = int(name.split("_")[1].split(".")[0])
+        pred = read_pfm(out / "depth" / f"{view_key(name)}.pfm")
+        if pred.shape != (240, 320):
+            continue  # the undistorter may crop; skip such views
+        gt = s.depths[v].numpy()
+        ok = pred > 0
+        preds.append(pred[ok])
+        gts.append(gt[ok])
+        ratios.append(np.median(gt[ok] / pred[ok]))
+    assert len(ratios) >= 6
+    scale = float(np.median(ratios))
+    rel = np.abs(scale * np.concatenate(preds) / np.concatenate(gts) - 1)
+    assert np.median(rel) < 0.25, np.median(rel)
