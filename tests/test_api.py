@@ -9,28 +9,18 @@ import pytest
 import torch
 
 import gdmvs
-from _tiny import TINY
+from _tiny import API_H, API_W, TINY, api_scene
 from gdmvs import DepthPredictor, DepthResult, GDPoseMVS, InputError, InputTypeError, estimate_depth
 from gdmvs.api import prepare_inputs
 
-H, W = 40, 56
+H, W = API_H, API_W
+scene = api_scene
 
 
 @pytest.fixture(scope="module")
 def net() -> GDPoseMVS:
     torch.manual_seed(0)
     return GDPoseMVS(TINY).eval()
-
-
-def scene(views: int = 3):
-    g = torch.Generator().manual_seed(1)
-    images = torch.rand(views, 3, H, W, generator=g)
-    K = torch.tensor([[50.0, 0, (W - 1) / 2], [0, 50.0, (H - 1) / 2], [0, 0, 1]])
-    poses = torch.eye(4).repeat(views, 1, 1)
-    for v in range(1, views):
-        poses[v, 0, 3] = -0.1 * v
-        poses[v, 1, 3] = 0.03 * v
-    return images, K, poses
 
 
 def test_torch_and_numpy_inputs_agree(net):

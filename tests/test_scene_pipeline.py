@@ -214,6 +214,12 @@ def test_interrupted_run_resumes_to_the_same_files(mvsnet_scene, tmp_path, weigh
     done = sorted(p.name for p in (resumed / "depth").iterdir())
     assert done == ["00000000.pfm", "00000001.pfm"]
     assert not [p for p in resumed.rglob("*") if ".tmp" in p.name]
+    # What SIGKILL would leave and atomic_write cannot clean up: temporary files of the
+    # view being written, and a preview written before its depth.
+    for folder, suffix in (("preview", ".png"), ("depth", ".pfm"), ("meta", ".json")):
+        (resumed / folder).mkdir(exist_ok=True)
+        (resumed / folder / f".00000002.a1b2c3d4e5f6.tmp{suffix}").write_bytes(b"half")
+    (resumed / "preview" / "00000002.png").write_bytes(b"stale")
 
     names = run_depth(mvsnet_scene, resumed, weights)
     assert names == [f"{v:08d}.png" for v in range(2, V)]
@@ -273,28 +279,6 @@ def test_other_settings_redo_the_views_and_overwrite_redoes_all(
         == V
     )
     assert len(calls) == n + V
-
-
-def test_a_killed_run_leaves_exactly_the_files_of_an_uninterrupted_one(
-    mvsnet_scene, tmp_path, weights, monkeypatch
-):
-    clean = tmp_path / "clean"
-    run_depth(mvsnet_scene, clean, weights)
-    killed = tmp_path / "killed"
-    with monkeypatch.context() as m:
-        count_calls(m, fail_after=3)
-        with pytest.raises(RuntimeError, match="simulated crash"):
-            run_depth(mvsnet_scene, killed, weights)
-    # What SIGKILL leaves and atomic_write cannot clean up: temporary files of the
-    # view being written, and a preview written before its depth.
-    for folder, suffix in (("preview", ".png"), ("depth", ".pfm"), ("meta", ".json")):
-        (killed / folder).mkdir(exist_ok=True)
-        (killed / folder / f".00000003.a1b2c3d4e5f6.tmp{suffix}").write_bytes(b"half")
-    (killed / "preview" / "00000003.png").write_bytes(
-        (clean / "preview" / "00000003.png").read_bytes()
-    )
-    run_depth(mvsnet_scene, killed, weights)
-    assert files_of(killed) == files_of(clean)
 
 
 def test_a_camera_that_does_not_fit_its_image_fails_that_view_only(

@@ -27,7 +27,14 @@ import torch
 from tqdm.auto import tqdm
 
 from gdmvs.errors import InputError, InputTypeError, check_finite, check_shape, where
-from gdmvs.geometry import inverse_pose, pixel_grid
+from gdmvs.geometry import (
+    inverse_pose,
+    pixel_grid,
+    project,
+    relative_pose,
+    transform_points,
+    unproject,
+)
 
 __all__ = [
     "Consistency",
@@ -204,17 +211,6 @@ def _check_positive(value: float, arg: str) -> None:
         raise InputError(arg, "a finite number > 0", repr(value))
 
 
-def _pixel_grid(h: int, w: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """Return ``(H*W, 3)`` homogeneous pixel centres ``(u, v, 1)``, row-major."""
-    pix = pixel_grid(h, w, dtype, device)
-    return torch.cat([pix, torch.ones_like(pix[:, :1])], dim=-1)
-
-
-def _transform(T: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
-    """Apply ``(B, 4, 4)`` rigid transforms to ``(B, N, 3)`` points."""
-    return X @ T[:, :3, :3].transpose(-1, -2) + T[:, None, :3, 3]
-
-
 def _sample_bilinear(
     depth: torch.Tensor, x: torch.Tensor, y: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -278,33 +274,31 @@ def _consistency(
     # relative to the reference depth, so it scales with the scene).
     eps = torch.finfo(dtype).eps
 
-    pix = _pixel_grid(h, w, dtype, device)  # (HW, 3)
+    pix = pixel_grid(h, w, dtype, device).expand(b, h * w, 2)
     d_ref = depth_ref.reshape(b, h * w)
     valid = d_ref > 0
-    X_ref = (pix @ torch.linalg.inv(K_ref).transpose(-1, -2)) * d_ref[..., None]
-    src_T_ref = pose_src @ inverse_pose(pose_ref)
-    X_src = _transform(src_T_ref, X_ref)
+    src_T_ref = relative_pose(pose_ref, pose_src)
+    X_src = transform_points(src_T_ref, unproject(pix, d_ref, K_ref))
     valid = valid & (X_src[..., 2] > eps * d_ref)
-    uvw = X_src @ K_src.transpose(-1, -2)
-    z_safe = torch.where(valid, uvw[..., 2], one)
-    x_src = torch.where(valid, uvw[..., 0] / z_safe, -one)
-    y_src = torch.where(valid, uvw[..., 1] / z_safe, -one)
+    z_safe = torch.where(valid, X_src[..., 2], one)
+    uv = project(torch.cat([X_src[..., :2], z_safe[..., None]], dim=-1), K_src)
+    x_src = torch.where(valid, uv[..., 0], -one)
+    y_src = torch.where(valid, uv[..., 1], -one)
 
     d_src, sampled = _sample_bilinear(depth_src, x_src, y_src)
     valid = valid & sampled
 
-    pix_src = torch.stack([x_src, y_src, torch.ones_like(x_src)], dim=-1)
-    X_src2 = (pix_src @ torch.linalg.inv(K_src).transpose(-1, -2)) * d_src[..., None]
-    X_ref2 = _transform(inverse_pose(src_T_ref), X_src2)
-    uvw2 = X_ref2 @ K_ref.transpose(-1, -2)
+    X_src2 = unproject(torch.stack([x_src, y_src], dim=-1), d_src, K_src)
+    X_ref2 = transform_points(inverse_pose(src_T_ref), X_src2)
     z_ref2 = X_ref2[..., 2]
     valid = valid & (z_ref2 > eps * d_ref)
-    z2_safe = torch.where(valid, uvw2[..., 2], one)
-    x_re = torch.where(valid, uvw2[..., 0] / z2_safe, zero)
-    y_re = torch.where(valid, uvw2[..., 1] / z2_safe, zero)
+    z2 = torch.where(valid, z_ref2, one)
+    uv2 = project(torch.cat([X_ref2[..., :2], z2[..., None]], dim=-1), K_ref)
+    x_re = torch.where(valid, uv2[..., 0], zero)
+    y_re = torch.where(valid, uv2[..., 1], zero)
     d_re = torch.where(valid, z_ref2, zero)
 
-    dist = torch.hypot(x_re - pix[:, 0], y_re - pix[:, 1])
+    dist = torch.hypot(x_re - pix[..., 0], y_re - pix[..., 1])
     rel = (d_re - d_ref).abs() / torch.where(valid, d_ref, one)
     mask = valid & (dist < max_reproj_px) & (rel < max_rel_depth)
     shape = (b, h, w)
@@ -628,8 +622,10 @@ def _camera_normals(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     direction back to the camera, so that it is always a unit vector.
     """
     h, w = depth.shape
-    pix = _pixel_grid(h, w, depth.dtype, depth.device)
-    rays = (pix @ torch.linalg.inv(K).T).reshape(h, w, 3)
+    rays = unproject(
+        pixel_grid(h, w, depth.dtype, depth.device), torch.ones_like(depth).reshape(-1), K
+    )
+    rays = rays.reshape(h, w, 3)
     X = rays * depth[..., None]
     valid = depth > 0
 
@@ -674,11 +670,11 @@ def _points_of_view(
     keep, depth = filtered
     h, w = depth.shape
     flat_keep = keep.reshape(-1)
-    pix = _pixel_grid(h, w, depth.dtype, depth.device)[flat_keep]
-    X_cam = (pix @ torch.linalg.inv(K).T) * depth.reshape(-1)[flat_keep][:, None]
+    pix = pixel_grid(h, w, depth.dtype, depth.device)[flat_keep]
+    X_cam = unproject(pix, depth.reshape(-1)[flat_keep], K)
     world_T_cam = inverse_pose(pose)
-    R, t = world_T_cam[:3, :3], world_T_cam[:3, 3]
-    xyz = (X_cam @ R.T + t).cpu().numpy().astype(np.float32)
+    R = world_T_cam[:3, :3]
+    xyz = transform_points(world_T_cam, X_cam).cpu().numpy().astype(np.float32)
     colours = np.ascontiguousarray(rgb[keep.cpu().numpy()])
     if not normals:
         return xyz, colours, None

@@ -46,6 +46,7 @@ __all__ = [
     "project",
     "relative_pose",
     "relative_pose_distance",
+    "scale_intrinsics",
     "scene_scale",
     "stride_intrinsics",
     "transform_points",
@@ -244,6 +245,37 @@ def world_to_camera(camera_to_world: Tensor, axes: str = "opencv") -> Tensor:
         flip = torch.diag(torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=T.dtype, device=T.device))
         T = T @ flip
     return inverse_pose(T)
+
+
+def scale_intrinsics(K: Tensor, sx: float, sy: float | None = None) -> Tensor:
+    """Intrinsics of an image resampled by ``sx`` (``sy``) under the pixel-centre convention.
+
+    The one place gdmvs rescales intrinsics for a resized image (resampling
+    by area: pixel ``u`` becomes ``(u + 0.5) s - 0.5``, so ``fx' = sx fx``,
+    ``skew' = sx skew``, ``cx' = (cx + 0.5) sx - 0.5``, likewise in y). For a
+    feature map of a strided convolution see :func:`stride_intrinsics`.
+
+    Args:
+        K: ``(*, 3, 3)``.
+        sx: new width / old width, e.g. 1/4.
+        sy: new height / old height; default ``sx``.
+
+    Returns:
+        ``(*, 3, 3)``.
+
+    Example:
+        >>> scale_intrinsics(torch.tensor([[8.0, 0, 7.5], [0, 8, 3.5], [0, 0, 1]]), 0.25)
+        tensor([[2.0000, 0.0000, 1.5000],
+                [0.0000, 2.0000, 0.5000],
+                [0.0000, 0.0000, 1.0000]])
+    """
+    sy = sx if sy is None else sy
+    S = torch.tensor(
+        [[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]],
+        dtype=K.dtype,
+        device=K.device,
+    )
+    return S @ K
 
 
 def stride_intrinsics(K: Tensor, stride: int) -> Tensor:

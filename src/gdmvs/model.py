@@ -14,6 +14,7 @@ from gdmvs import geometry as G
 from gdmvs.attention import MultiViewDisparityAttention
 from gdmvs.config import ModelConfig, StageConfig
 from gdmvs.encoders import Encoder
+from gdmvs.geometry import scale_intrinsics
 from gdmvs.refine import DisparityEncoder, UpdateBlock, convex_upsample, masked_softmax, uncertainty
 from gdmvs.sampling import EpipolarCost, epipolar_search, stride_upsample
 
@@ -27,32 +28,6 @@ __all__ = [
     "scale_intrinsics",
     "search_initial_depth",
 ]
-
-
-def scale_intrinsics(K: Tensor, factor: float) -> Tensor:
-    """Intrinsics of an image resampled by ``factor`` under the pixel-centre convention.
-
-    Pixel ``u`` of the original becomes ``(u + 0.5) * factor - 0.5``.
-
-    Args:
-        K: ``(*, 3, 3)``.
-        factor: e.g. 1/4 for a feature map at quarter resolution.
-
-    Returns:
-        ``(*, 3, 3)``.
-
-    Example:
-        >>> scale_intrinsics(torch.tensor([[8.0, 0, 7.5], [0, 8, 3.5], [0, 0, 1]]), 0.25)
-        tensor([[2.0000, 0.0000, 1.5000],
-                [0.0000, 2.0000, 0.5000],
-                [0.0000, 0.0000, 1.0000]])
-    """
-    S = torch.tensor(
-        [[factor, 0, 0.5 * factor - 0.5], [0, factor, 0.5 * factor - 0.5], [0, 0, 1]],
-        dtype=K.dtype,
-        device=K.device,
-    )
-    return S @ K
 
 
 @dataclass

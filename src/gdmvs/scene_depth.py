@@ -51,7 +51,8 @@ from tqdm.auto import tqdm
 from gdmvs._version import __version__
 from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
-from gdmvs.fusion import FusedCloud, fuse_depth_maps
+from gdmvs.fusion import FusedCloud, _camera_normals, fuse_depth_maps
+from gdmvs.geometry import scale_intrinsics
 from gdmvs.io import (
     Scene,
     SceneFormatError,
@@ -567,26 +568,6 @@ def read_colmap_array(path: str | os.PathLike[str]) -> np.ndarray:
     return out[..., 0] if c == 1 else out
 
 
-def _normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Unit normals ``(H, W, 3)`` in camera axes, facing the camera; 0 where depth is 0."""
-    h, w = depth.shape
-    v, u = np.meshgrid(
-        np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij"
-    )
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
-    X = rays * depth[..., None]
-    dx = np.zeros_like(X)
-    dy = np.zeros_like(X)
-    dx[:, 1:-1] = X[:, 2:] - X[:, :-2]
-    dy[1:-1] = X[2:] - X[:-2]
-    n = np.cross(dx, dy)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.where(norm > 0, n / np.maximum(norm, 1e-300), 0.0)
-    n = np.where((n * X).sum(-1, keepdims=True) > 0, -n, n)  # towards the camera
-    valid = depth > 0
-    return np.where(valid[..., None], n, 0.0).astype(np.float32)
-
-
 def _sample_points(
     depth: np.ndarray, K: np.ndarray, pose: np.ndarray, count: int = 400
 ) -> np.ndarray:
@@ -657,7 +638,9 @@ def write_colmap_workspace(
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         name = scene.names[v]
         write_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", depth)
-        normals = _normals_from_depth(depth, np.asarray(scene.K[v]))
+        d64 = torch.from_numpy(depth.astype(np.float64))
+        n_cam = _camera_normals(d64, torch.from_numpy(np.asarray(scene.K[v])))
+        normals = torch.where(d64[..., None] > 0, n_cam, 0.0).numpy()
         write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
         dest = ws / "images" / name
         dest.parent.mkdir(parents=True, exist_ok=True)
@@ -723,19 +706,6 @@ def _image_size(path: Path) -> tuple[int, int]:
     except (OSError, ValueError, SyntaxError) as exc:
         raise SceneFormatError(path, f"does not decode as an image ({exc})") from None
     return int(h), int(w)
-
-
-def _scale_intrinsics(
-    K: npt.NDArray[np.float64], src: tuple[int, int], dst: tuple[int, int]
-) -> npt.NDArray[np.float64]:
-    """``K`` of an image of size ``src`` resized to ``dst`` (as resize_with_intrinsics)."""
-    sy, sx = dst[0] / src[0], dst[1] / src[1]
-    K2 = np.array(K, dtype=np.float64)
-    K2[0, :] *= sx
-    K2[1, :] *= sy
-    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return K2
 
 
 def fuse_scene(
@@ -820,7 +790,11 @@ def fuse_scene(
         size = _pfm_size(depth_root / f"{keys[v]}.pfm")
         image_size = _image_size(scene.image_paths[v])
         if size != image_size:
-            Ks[v] = _scale_intrinsics(scene.K[v], image_size, size)
+            Ks[v] = scale_intrinsics(
+                torch.from_numpy(np.asarray(scene.K[v], np.float64)),
+                size[1] / image_size[1],
+                size[0] / image_size[0],
+            ).numpy()
         sizes[v] = size
     sources = {v: [s for s in scene.sources[v] if s in present] for v in have}
 

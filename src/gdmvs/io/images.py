@@ -15,8 +15,10 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
 from gdmvs.errors import InputError, InputTypeError
+from gdmvs.geometry import scale_intrinsics
 from gdmvs.io import SceneFormatError
 from gdmvs.io._atomic import atomic_write
 from gdmvs.io._common import as_matrices, require
@@ -139,11 +141,7 @@ def resize_with_intrinsics(
     out_h, out_w = _as_size(size, "size")
     h, w = a.shape[:2]
     sx, sy = out_w / w, out_h / h
-    K2 = Km.copy()
-    K2[0, :] *= sx
-    K2[1, :] *= sy
-    K2[0, 2] = (Km[0, 2] + 0.5) * sx - 0.5
-    K2[1, 2] = (Km[1, 2] + 0.5) * sy - 0.5
+    K2 = scale_intrinsics(torch.from_numpy(np.array(Km, np.float64)), sx, sy).numpy()
     if (out_h, out_w) == (h, w):
         return a.copy(), K2
     if resample == "nearest":
