@@ -148,8 +148,17 @@ def test_writers_leave_no_partial_file(
              "image": "i.png", "colmap": "cameras.txt"}  # fmt: skip
     dest = tmp_path / names[writer]
     dest.write_bytes(b"previous")
-    if writer in ("pfm", "ply"):
-        monkeypatch.setattr(f"gdmvs.io.{writer}.open", _failing_open, raising=False)
+    if writer == "pfm":
+        monkeypatch.setattr("gdmvs.io.pfm.open", _failing_open, raising=False)
+    elif writer == "ply":
+        import plyfile
+
+        def failing_write(self, stream):
+            with open(stream, "wb") as f:
+                f.write(b"half a cloud")
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(plyfile.PlyData, "write", failing_write)
     elif writer == "image":
         monkeypatch.setattr(PIL_Image.Image, "save", _failing_pil_save)
     else:
@@ -697,3 +706,32 @@ def test_detect_format_neither(tmp_path: Path) -> None:
     assert_names_file(exc, tmp_path)
     with pytest.raises(FileNotFoundError):
         detect_format(tmp_path / "absent")
+
+
+def test_colmap_quaternions_match_scipy_including_half_turns():
+    from scipy.spatial.transform import Rotation
+
+    from gdmvs.io.colmap import _rotmat_to_qvec
+
+    rng = np.random.default_rng(3)
+    mats = [random_rotation(rng) for _ in range(50)]
+    mats += [np.diag(d) for d in ([1.0, -1, -1], [-1.0, 1, -1], [-1.0, -1, 1], [1.0, 1, 1])]
+    for R in mats:
+        x, y, z, w = Rotation.from_matrix(R).as_quat()
+        want = np.array([w, x, y, z]) * (1 if w >= 0 else -1)
+        got = _rotmat_to_qvec(R)
+        # q and -q are the same rotation; at w = 0 either sign is COLMAP-valid.
+        assert np.allclose(got, want, atol=1e-9) or (abs(w) < 1e-9 and np.allclose(got, -want))
+
+
+def test_ply_reads_list_properties_and_any_element_order(tmp_path: Path) -> None:
+    path = tmp_path / "mesh.ply"
+    path.write_text(
+        "ply\nformat ascii 1.0\nelement face 1\nproperty list uchar int vertex_indices\n"
+        "element vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "property list uchar float extra\nend_header\n3 0 1 2\n"
+        "0 0 0 1 5.0\n1 0 0 2 5.0 6.0\n0 1 0 0\n"
+    )
+    cloud = read_ply(path)
+    np.testing.assert_array_equal(cloud["xyz"], [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    assert set(cloud) == {"xyz"}

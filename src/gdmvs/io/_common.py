@@ -14,7 +14,13 @@ from gdmvs.errors import InputError, InputTypeError
 __all__ = ["as_matrices", "fmt_float", "require"]
 
 # The optional dependency each lazily imported module comes from (pyproject extras).
-_EXTRA = {"PIL": "io", "matplotlib": "io", "pycolmap": "colmap", "scipy": "eval"}
+_EXTRA = {
+    "PIL": "io",
+    "matplotlib": "io",
+    "plyfile": "io",
+    "pycolmap": "colmap",
+    "scipy": "eval",
+}
 
 
 def require(module: str, purpose: str) -> ModuleType:

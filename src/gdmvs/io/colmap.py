@@ -290,25 +290,15 @@ def select_views_colmap(
 
 
 def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix (Shepperd's method)."""
-    tr = np.trace(R)
-    diag = np.diag(R)
-    k = int(np.argmax([tr, *diag]))
-    if k == 0:
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif k == 1:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif k == 2:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    qv = np.asarray(q, dtype=np.float64)
-    qv /= np.linalg.norm(qv)
-    return qv if qv[0] >= 0 else -qv
+    """Unit quaternion ``(w, x, y, z)`` of a rotation matrix, ``w >= 0`` (COLMAP's order)."""
+    import torch
+    from kornia.geometry.conversions import rotation_matrix_to_quaternion
+
+    q: np.ndarray = rotation_matrix_to_quaternion(
+        torch.from_numpy(np.asarray(R, np.float64))
+    ).numpy()
+    q = q / np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
 
 
 def write_colmap_text(

@@ -1,15 +1,16 @@
-"""PLY point clouds: binary little-endian writing, and reading of what it writes.
+"""PLY point clouds through ``plyfile`` (the ``io`` extra).
 
 :func:`write_ply` writes a ``vertex`` element with ``x y z`` (float32),
-optionally ``nx ny nz`` (float32) and ``red green blue`` (uchar).
-:func:`read_ply` reads the ``vertex`` element of binary (either byte order)
-or ASCII files, provided it is the first element (the usual layout, with any
-``face`` element after it).
+optionally ``nx ny nz`` (float32) and ``red green blue`` (uchar), binary
+little-endian. :func:`read_ply` reads the ``vertex`` element of any PLY file
+``plyfile`` reads: binary of either byte order or ASCII, in any element
+order, with list properties (faces, or lists on the vertices) ignored.
 """
 
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -17,15 +18,13 @@ import numpy.typing as npt
 from gdmvs.errors import InputError, InputTypeError
 from gdmvs.io import SceneFormatError
 from gdmvs.io._atomic import atomic_write
+from gdmvs.io._common import require
 
 __all__ = ["read_ply", "write_ply"]
 
-_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}  # fmt: skip
+
+def _plyfile() -> Any:
+    return require("plyfile", "reading and writing PLY point clouds")
 
 
 def _points(x: npt.ArrayLike | None, arg: str, n: int | None) -> np.ndarray | None:
@@ -96,18 +95,15 @@ def write_ply(
     if cols is not None:
         for k, name in enumerate(("red", "green", "blue")):
             data[name] = cols[:, k]
-    names = {"<f4": "float", "u1": "uchar"}
-    header = [
-        "ply",
-        "format binary_little_endian 1.0",
-        "comment written by gdmvs",
-        f"element vertex {n}",
-    ]
-    header += [f"property {names[t]} {name}" for name, t in fields]
-    header.append("end_header")
-    with atomic_write(path) as tmp, open(tmp, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(data.tobytes())
+    ply = _plyfile()
+    doc = ply.PlyData(
+        [ply.PlyElement.describe(data, "vertex")],
+        text=False,
+        byte_order="<",
+        comments=["written by gdmvs"],
+    )
+    with atomic_write(path) as tmp:
+        doc.write(str(tmp))
 
 
 def read_ply(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
@@ -115,17 +111,19 @@ def read_ply(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
 
     Args:
         path: a ``.ply`` file, ``binary_little_endian``, ``binary_big_endian``
-            or ``ascii``, whose first element is ``vertex``.
+            or ``ascii``, with a ``vertex`` element.
 
     Returns:
         ``"xyz"``: float32 ``(N, 3)``; ``"rgb"``: uint8 ``(N, 3)`` when the file
         has ``red green blue``; ``"normals"``: float32 ``(N, 3)`` when it has
-        ``nx ny nz``. Other vertex properties are read and dropped.
+        ``nx ny nz``. Other vertex properties, list properties and other
+        elements are read and dropped.
 
     Raises:
         FileNotFoundError: when the file does not exist.
-        SceneFormatError: on a bad header, an unsupported layout or a
-            truncated file.
+        SceneFormatError: on a bad header, a missing ``vertex`` element or
+            coordinate, or a truncated file.
+        ImportError: when plyfile is missing (``pip install "gdmvs[io]"``).
 
     Example:
         >>> import tempfile
@@ -137,65 +135,23 @@ def read_ply(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         >>> read_ply(path)["xyz"]
         array([[1., 2., 3.]], dtype=float32)
     """
-    with open(path, "rb") as f:
-        raw = f.read()
-    end = raw.find(b"end_header")
-    if not raw.startswith(b"ply") or end < 0:
-        raise SceneFormatError(path, "not a PLY file (no 'ply' magic or no 'end_header')")
-    nl = raw.find(b"\n", end)
-    body = raw[nl + 1 :] if nl >= 0 else b""
-    lines = raw[:end].decode("ascii", errors="replace").splitlines()
-    fmt = None
-    elements: list[tuple[str, int, list[tuple[str, str]]]] = []
-    for n, line in enumerate(lines, 1):
-        words = line.split()
-        if not words or words[0] in ("ply", "comment", "obj_info"):
-            continue
-        if words[0] == "format" and len(words) >= 2:
-            fmt = words[1]
-        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
-            elements.append((words[1], int(words[2]), []))
-        elif words[0] == "property" and elements:
-            if words[1] == "list":
-                elements[-1][2].append((words[-1], "list"))
-            elif len(words) == 3 and words[1] in _TYPES:
-                elements[-1][2].append((words[2], _TYPES[words[1]]))
-            else:
-                raise SceneFormatError(path, f"header line {n}: bad property {line.strip()!r}")
-        else:
-            raise SceneFormatError(path, f"header line {n}: unexpected {line.strip()!r}")
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise SceneFormatError(path, f"unsupported PLY format {fmt!r}")
-    if not elements or elements[0][0] != "vertex":
-        raise SceneFormatError(path, "the first element must be 'vertex'")
-    _, count, props = elements[0]
-    names = [p for p, _ in props]
-    if any(t == "list" for _, t in props):
-        raise SceneFormatError(path, "list properties in 'vertex' are not supported")
+    ply = _plyfile()
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{os.fspath(path)}: no such PLY file")
+    try:
+        doc = ply.PlyData.read(os.fspath(path))
+    except (ply.PlyParseError, ValueError, EOFError, UnicodeDecodeError) as exc:
+        raise SceneFormatError(
+            path, f"not a readable PLY file (truncated or malformed): {exc}"
+        ) from exc
+    if "vertex" not in doc:
+        raise SceneFormatError(path, "no 'vertex' element")
+    data = doc["vertex"].data
+    names = data.dtype.names or ()
     for need in ("x", "y", "z"):
         if need not in names:
             raise SceneFormatError(path, f"the vertex element has no '{need}' property")
-    if fmt == "ascii":
-        rows = body.decode("ascii", errors="replace").split("\n")[:count]
-        try:
-            table = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64)
-            table = table.reshape(len(rows), -1) if rows else np.zeros((0, len(props)))
-        except ValueError:
-            raise SceneFormatError(path, "malformed ASCII vertex data") from None
-        if table.shape != (count, len(props)):
-            raise SceneFormatError(path, f"expected {count} vertices of {len(props)} values")
-        cols = {name: table[:, k] for k, name in enumerate(names)}
-    else:
-        order = "<" if fmt == "binary_little_endian" else ">"
-        dtype = np.dtype([(name, order + t) for name, t in props])
-        if len(body) < count * dtype.itemsize:
-            raise SceneFormatError(
-                path,
-                f"truncated: {count} vertices need {count * dtype.itemsize} bytes, "
-                f"the file holds {len(body)}",
-            )
-        data = np.frombuffer(body, dtype=dtype, count=count)
-        cols = {name: data[name] for name in names}
+    cols = {name: np.asarray(data[name]) for name in names if data.dtype[name].shape == ()}
     out = {"xyz": np.stack([cols[c] for c in "xyz"], axis=1).astype(np.float32)}
     if all(c in cols for c in ("red", "green", "blue")):
         out["rgb"] = np.stack([cols[c] for c in ("red", "green", "blue")], axis=1).astype(np.uint8)
