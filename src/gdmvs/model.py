@@ -352,14 +352,12 @@ class GDPoseMVS(nn.Module):
                 s = scale[:, None, None, None]
                 search = InitSearch(logits, d_samples * s, init.valid, st_c.size)
 
-        coarse_up, _, _, _ = self._stage(
-            self.coarse, cfg.coarse, st_c, f16, c16, depth0, ref_T_src, n_c, every
-        )
+        coarse_up, _, _, _ = self._stage(self.coarse, st_c, f16, c16, depth0, ref_T_src, n_c, every)
         with _fp32(images):
             st_f = self._geometry(K, src_T_ref, 4, Hp // 4, Wp // 4)
         depth_c = coarse_up[-1].detach().reshape(B, -1)
         fine_up, fine_hidden, mask, seen = self._stage(
-            self.fine, cfg.fine, st_f, f4, c4, depth_c, ref_T_src, n_f, every
+            self.fine, st_f, f4, c4, depth_c, ref_T_src, n_f, every
         )
         rows = (torch.arange(H, device=seen.device) + 2) // 4  # nearest 1/4 pixel: 4 j
         cols = (torch.arange(W, device=seen.device) + 2) // 4
@@ -403,7 +401,6 @@ class GDPoseMVS(nn.Module):
     def _stage(
         self,
         net: _StageNet,
-        sc: StageConfig,
         st: _Stage,
         feats: Tensor,
         ctx: Tensor,
@@ -418,6 +415,7 @@ class GDPoseMVS(nn.Module):
             The x4-upsampled depths, the fused hidden state, the last upsampling
             mask and ``(B, N)`` whether some source sees each pixel.
         """
+        sc = net.stage
         B, S = ref_T_src.shape[:2]
         h, w = st.size
         N = h * w
