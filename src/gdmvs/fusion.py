@@ -17,6 +17,7 @@ NaN, Inf or negative are treated as invalid (0), never propagated.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -711,6 +712,103 @@ def _references(
     return out
 
 
+def _as_loader(
+    depths: Sequence[ArrayLike] | ViewLoader,
+    images: Sequence[ArrayLike] | None,
+    confidences: Sequence[ArrayLike | None] | None,
+    num_views: int,
+) -> ViewLoader:
+    """The views as a loader ``view -> (depth, confidence or None, image)``."""
+    if callable(depths):
+        for arg, value in (("images", images), ("confidences", confidences)):
+            if value is not None:
+                raise InputError(arg, "None with a loader (the loader returns it)", "a value")
+        return depths
+    if not isinstance(depths, Sequence) and not isinstance(depths, (np.ndarray, torch.Tensor)):
+        raise InputTypeError("depths", "a sequence of depth maps or a loader callable", depths)
+    if images is None:
+        raise InputError("images", "one image per depth map", "None")
+    for arg, seq in (("depths", depths), ("images", images), ("confidences", confidences)):
+        if seq is not None and len(seq) != num_views:
+            raise InputError(arg, f"one entry per pose ({num_views})", str(len(seq)))
+    return functools.partial(_from_sequences, depths, images, confidences)
+
+
+def _from_sequences(
+    depths: Sequence[ArrayLike],
+    images: Sequence[ArrayLike],
+    confidences: Sequence[ArrayLike | None] | None,
+    view: int,
+) -> tuple[ArrayLike, ArrayLike | None, ArrayLike]:
+    return depths[view], None if confidences is None else confidences[view], images[view]
+
+
+class _ViewCache:
+    """The loaded, checked views of the current reference and its sources (loaded once each)."""
+
+    def __init__(self, loader: ViewLoader) -> None:
+        self.loader = loader
+        self.views: dict[int, tuple[torch.Tensor, torch.Tensor | None, ArrayLike]] = {}
+
+    def get(self, view: int) -> tuple[torch.Tensor, torch.Tensor | None, ArrayLike]:
+        if view not in self.views:
+            depth, conf, image = self.loader(view)
+            d = _as_depth(depth, "depths", view)
+            c = (
+                None
+                if conf is None
+                else _as_confidence(conf, "confidences", d.shape, d.dtype, d.device, view)
+            )
+            self.views[view] = (d, c, image)
+        return self.views[view]
+
+    def keep_only(self, needed: set[int]) -> None:
+        for view in [v for v in self.views if v not in needed]:
+            del self.views[view]
+
+
+def _fuse_reference(
+    cache: _ViewCache,
+    ref: int,
+    srcs: Sequence[int],
+    K64: torch.Tensor,
+    P64: torch.Tensor,
+    min_consistent: int,
+    max_reproj_px: float,
+    max_rel_depth: float,
+    min_confidence: float | None,
+    normals: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Filter one reference view against its sources; its kept points, colours and normals."""
+    d_ref, conf, image = cache.get(ref)
+    K_all = K64.to(dtype=d_ref.dtype, device=d_ref.device)
+    P_all = P64.to(dtype=d_ref.dtype, device=d_ref.device)
+    if min_confidence is not None and conf is None:
+        raise InputError(
+            "confidences",
+            "a confidence map for every reference view when min_confidence is set",
+            "None",
+            ref,
+        )
+    src_data = [
+        (cache.get(s)[0].to(dtype=d_ref.dtype, device=d_ref.device), K_all[s], P_all[s])
+        for s in srcs
+    ]
+    filtered = _filter(
+        d_ref,
+        K_all[ref],
+        P_all[ref],
+        src_data,
+        min_consistent,
+        max_reproj_px,
+        max_rel_depth,
+        conf,
+        min_confidence,
+    )
+    rgb = _as_rgb(image, "images", ref, (d_ref.shape[0], d_ref.shape[1]))
+    return _points_of_view(filtered, K_all[ref], P_all[ref], rgb, normals)
+
+
 def fuse_depth_maps(
     depths: Sequence[ArrayLike] | ViewLoader,
     images: Sequence[ArrayLike] | None,
@@ -782,90 +880,40 @@ def fuse_depth_maps(
     _check_thresholds(min_consistent, max_reproj_px, max_rel_depth, min_confidence)
     P_in = _as_tensor(poses, "poses")
     num_views = check_shape(P_in, "poses", ("V", 4, 4))["V"]
-    loader: ViewLoader
-    if callable(depths):
-        for arg, value in (("images", images), ("confidences", confidences)):
-            if value is not None:
-                raise InputError(arg, "None with a loader (the loader returns it)", "a value")
-        loader = depths
-    else:
-        if not isinstance(depths, Sequence) and not isinstance(depths, (np.ndarray, torch.Tensor)):
-            raise InputTypeError("depths", "a sequence of depth maps or a loader callable", depths)
-        if images is None:
-            raise InputError("images", "one image per depth map", "None")
-        for arg, seq in (("depths", depths), ("images", images), ("confidences", confidences)):
-            if seq is not None and len(seq) != num_views:
-                raise InputError(arg, f"one entry per pose ({num_views})", str(len(seq)))
-        depth_seq, image_seq = depths, images
-
-        def loader(view: int) -> tuple[ArrayLike, ArrayLike | None, ArrayLike]:
-            conf = None if confidences is None else confidences[view]
-            return depth_seq[view], conf, image_seq[view]
-
+    loader = _as_loader(depths, images, confidences, num_views)
     refs = _references(sources, num_views)
     # Validate the cameras once, up front; each reference gets them in its depth's dtype.
     K64, P64 = _cameras(Ks, P_in, torch.float64, torch.device("cpu"))
-    cache: dict[int, tuple[torch.Tensor, torch.Tensor | None, ArrayLike]] = {}
-
-    def get(view: int) -> tuple[torch.Tensor, torch.Tensor | None, ArrayLike]:
-        if view not in cache:
-            depth, conf, image = loader(view)
-            d = _as_depth(depth, "depths", view)
-            c = (
-                None
-                if conf is None
-                else _as_confidence(conf, "confidences", d.shape, d.dtype, d.device, view)
-            )
-            cache[view] = (d, c, image)
-        return cache[view]
-
-    xyz_parts: list[np.ndarray] = []
-    rgb_parts: list[np.ndarray] = []
-    normal_parts: list[np.ndarray] = []
-    index_parts: list[np.ndarray] = []
+    cache = _ViewCache(loader)
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray | None, int]] = []
     for ref, srcs in tqdm(refs, desc="fusion", unit="view", disable=not progress):
-        needed = {ref, *srcs}
-        for view in [v for v in cache if v not in needed]:
-            del cache[view]
-        d_ref, conf, image = get(ref)
-        K_all = K64.to(dtype=d_ref.dtype, device=d_ref.device)
-        P_all = P64.to(dtype=d_ref.dtype, device=d_ref.device)
-        if min_confidence is not None and conf is None:
-            raise InputError(
-                "confidences",
-                "a confidence map for every reference view when min_confidence is set",
-                "None",
+        cache.keep_only({ref, *srcs})
+        parts.append(
+            (
+                *_fuse_reference(
+                    cache,
+                    ref,
+                    srcs,
+                    K64,
+                    P64,
+                    int(min_consistent),
+                    max_reproj_px,
+                    max_rel_depth,
+                    min_confidence,
+                    normals,
+                ),
                 ref,
             )
-        src_data = [
-            (get(s)[0].to(dtype=d_ref.dtype, device=d_ref.device), K_all[s], P_all[s]) for s in srcs
-        ]
-        filtered = _filter(
-            d_ref,
-            K_all[ref],
-            P_all[ref],
-            src_data,
-            int(min_consistent),
-            max_reproj_px,
-            max_rel_depth,
-            conf,
-            min_confidence,
         )
-        rgb = _as_rgb(image, "images", ref, (d_ref.shape[0], d_ref.shape[1]))
-        xyz, colours, view_normals = _points_of_view(filtered, K_all[ref], P_all[ref], rgb, normals)
-        xyz_parts.append(xyz)
-        rgb_parts.append(colours)
-        index_parts.append(np.full(len(xyz), ref, dtype=np.int64))
-        if view_normals is not None:
-            normal_parts.append(view_normals)
-        # Drop this reference's views now, so that only the cache holds views
-        # while the next reference's views load.
-        del d_ref, conf, image, src_data, filtered, rgb
-    cache.clear()
+    cache.keep_only(set())
 
     def cat(parts: list[np.ndarray], shape: tuple[int, ...], dtype: type) -> np.ndarray:
         return np.concatenate(parts, axis=0) if parts else np.zeros(shape, dtype)
 
+    xyz_parts = [p[0] for p in parts]
+    rgb_parts = [p[1] for p in parts]
+    normal_parts = [p[2] for p in parts if p[2] is not None]
+    index_parts = [np.full(len(p[0]), p[3], dtype=np.int64) for p in parts]
     return FusedCloud(
         xyz=cat(xyz_parts, (0, 3), np.float32),
         rgb=cat(rgb_parts, (0, 3), np.uint8),
