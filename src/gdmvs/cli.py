@@ -91,6 +91,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         photo_textures=args.photo_textures,
         augment=args.augment,
         gamma=args.gamma,
+        synthetic_offset=args.synthetic_offset,
     )
     train(cfg, resume=args.resume, max_steps=args.max_steps, progress=not args.no_progress)
     return 0
@@ -356,10 +357,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--warmup", type=int, default=0, help="linear warm-up steps")
     s.add_argument("--init-weights", help="start from these weights (matching parameters)")
     s.add_argument(
-        "--rigs", nargs="+", default=["ring", "forward"], choices=["ring", "forward", "stereo"]
+        "--rigs",
+        nargs="+",
+        default=["ring", "forward"],
+        choices=["ring", "forward", "stereo"],
+        help="synthetic rigs, drawn uniformly from the list (repeat one to weight it)",
     )
     s.add_argument("--photo-textures", action="store_true", help="needs scikit-image")
     s.add_argument("--augment", action="store_true", help="per-view photometric augmentation")
+    s.add_argument(
+        "--synthetic-offset", type=int, default=0, help="seed of the first synthetic scene"
+    )
     s.set_defaults(func=_cmd_train)
 
     _add_scene_commands(sub)

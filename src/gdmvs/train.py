@@ -83,6 +83,8 @@ class TrainConfig:
         rigs: the synthetic rigs to draw from (see ``gdmvs.data.synthetic``).
         photo_textures: also texture synthetic surfaces with photographs.
         augment: per-view photometric augmentation of synthetic samples.
+        synthetic_offset: seed of the first synthetic scene (a continuation
+            run starts past the scenes its predecessor saw).
     """
 
     out: str = "runs/train"
@@ -119,6 +121,7 @@ class TrainConfig:
     rigs: tuple[str, ...] = ("ring", "forward")
     photo_textures: bool = False
     augment: bool = False
+    synthetic_offset: int = 0
 
     def __post_init__(self) -> None:
         choices = {
@@ -364,6 +367,7 @@ def _make_dataset(cfg: TrainConfig) -> torch.utils.data.Dataset[dict[str, Tensor
             rigs=cfg.rigs,
             photo_textures=cfg.photo_textures,
             augment=cfg.augment,
+            seed_offset=cfg.synthetic_offset,
         )
     from gdmvs.data import datasets
 
