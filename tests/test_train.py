@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import subprocess
@@ -190,3 +191,86 @@ def test_data_workers_give_the_same_run(tmp_path):
     b = train(base_cfg(tmp_path / "b", epochs=1, num_workers=2), progress=False)
     for (k, v), (_, w) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert torch.equal(v, w), k
+
+
+def test_loss_variants_and_weightings():
+    gt = torch.rand(1, 16, 16) + 1
+    out = fake_output(gt)
+    out.coarse_depths = [gt[:, ::4, ::4] * 2]  # coarse iteration 0 is off by log 2
+    out.fine_depths = [gt, gt * 1.5]  # fine iteration 1 off by 1.5x
+    _, p = sequence_loss(out, gt, gamma=0.5, loss="log", weighting="paper")
+    assert p["coarse_0"] == pytest.approx(float(torch.log(torch.tensor(2.0))), rel=1e-5)
+    assert p["fine_1"] == pytest.approx(float(torch.log(torch.tensor(1.5))), rel=1e-5)
+    # paper: gamma^k per stage (coarse_0 and fine_0 weigh 1, fine_1 weighs 0.5).
+    assert p["loss"] == pytest.approx(p["coarse_0"] + 0.5 * p["fine_1"] + 0.1 * p["confidence"])
+    # raft: over the whole sequence (coarse_0, fine_0, fine_1) the last weighs 1.
+    _, r = sequence_loss(out, gt, gamma=0.5, loss="log", weighting="raft")
+    assert r["loss"] == pytest.approx(0.25 * r["coarse_0"] + r["fine_1"] + 0.1 * r["confidence"])
+    # The log loss is scale-free: the same relative errors at another scale cost the same.
+    s = fake_output(gt * 1e3)
+    s.coarse_depths, s.fine_depths = (
+        [c * 1e3 for c in out.coarse_depths],
+        [f * 1e3 for f in out.fine_depths],
+    )
+    _, q = sequence_loss(s, gt * 1e3, gamma=0.5, loss="log")
+    assert q["coarse_0"] == pytest.approx(p["coarse_0"], rel=1e-5)
+    with pytest.raises(ValueError, match=r"TrainConfig\.loss"):
+        TrainConfig(loss="l2")
+    with pytest.raises(ValueError, match=r"TrainConfig\.weighting"):
+        TrainConfig(weighting="uniform")
+
+
+def test_cosine_schedule_with_warmup():
+    from gdmvs.train import _lr
+
+    cfg = TrainConfig(lr=1e-3, epochs=1, steps_per_epoch=100, schedule="cosine", warmup_steps=10)
+    lrs = [_lr(cfg, k) for k in range(100)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert all(a < b for a, b in itertools.pairwise(lrs[:10]))
+    assert all(a >= b for a, b in itertools.pairwise(lrs[9:]))
+    assert lrs[-1] < 1e-6
+    step = TrainConfig(lr=1e-3, steps_per_epoch=10, lr_halve_every=1)
+    assert _lr(step, 9) == 1e-3 and _lr(step, 10) == 5e-4
+
+
+def test_init_weights_copies_matching_parameters(tmp_path):
+    from gdmvs.train import _load_matching
+    from gdmvs.weights import save_model
+
+    torch.manual_seed(3)
+    src = GDPoseMVS(TINY)
+    save_model(src, tmp_path / "src.safetensors")
+    torch.manual_seed(4)
+    dst = GDPoseMVS(TINY.replace(init="search"))  # one parameter more: the search temperature
+    n = _load_matching(dst, str(tmp_path / "src.safetensors"))
+    assert n == len(src.state_dict())
+    for name, t in src.state_dict().items():
+        assert torch.equal(dst.state_dict()[name], t)
+    assert dst.search_log_temp is not None
+
+
+def test_a_short_run_with_every_new_option(tmp_path):
+    pytest.importorskip("skimage")
+    cfg = base_cfg(
+        tmp_path / "run",
+        model=TINY.replace(init="search"),
+        loss="log",
+        weighting="raft",
+        schedule="cosine",
+        warmup_steps=1,
+        rigs=("stereo", "ring"),
+        photo_textures=True,
+        augment=True,
+        synthetic_offset=500,
+        epochs=1,
+    )
+    seen = []
+    model = train(cfg, progress=False, on_step=lambda k, m: seen.append(k))
+    assert seen == [1, 2]
+    log = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    header = log[0].split(",")
+    assert "search" in header
+    row = dict(zip(header, log[-1].split(","), strict=True))
+    assert float(row["search"]) > 0 and torch.isfinite(torch.tensor(float(row["loss"])))
+    assert load_model(tmp_path / "run" / "final.safetensors").config.init == "search"
+    assert isinstance(model, GDPoseMVS)
