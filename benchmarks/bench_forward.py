@@ -2,6 +2,7 @@
 
     python benchmarks/bench_forward.py                       # base preset, 3 sizes, 5 views
     python benchmarks/bench_forward.py --preset small --repeats 5
+    python benchmarks/bench_forward.py --preset small --init search   # the bundled weights' model
 
 Each configuration runs in a fresh subprocess so that its peak RSS is its own.
 Random weights, float32, eval mode, iterations (8, 2). Also measured in the
@@ -44,14 +45,16 @@ def scene(views: int, H: int, W: int):
     return images, K, poses
 
 
-def run_one(preset_name: str, views: int, H: int, W: int, repeats: int) -> dict[str, object]:
+def run_one(
+    preset_name: str, views: int, H: int, W: int, repeats: int, init: str = "midpoint"
+) -> dict[str, object]:
     from torch.utils.flop_counter import FlopCounterMode
 
     from gdmvs.config import preset
     from gdmvs.model import GDPoseMVS
 
     torch.manual_seed(0)
-    net = GDPoseMVS(preset(preset_name)).eval()
+    net = GDPoseMVS(preset(preset_name).replace(init=init)).eval()
     images, K, poses = scene(views, H, W)
     times = []
     with torch.inference_mode():
@@ -93,11 +96,12 @@ def main() -> None:
         "--scaling-views", type=int, default=9, help="second view count, timed at the first size"
     )
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--init", default="midpoint", choices=["midpoint", "search"])
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one config, print its JSON
     args = p.parse_args()
     if args.one:
         views, H, W = (int(x) for x in args.one.split(","))
-        print(json.dumps(run_one(args.preset, views, H, W, args.repeats)))
+        print(json.dumps(run_one(args.preset, views, H, W, args.repeats, args.init)))
         return
 
     def child(views: int, size: str) -> dict[str, object]:
@@ -109,6 +113,8 @@ def main() -> None:
             args.preset,
             "--repeats",
             str(args.repeats),
+            "--init",
+            args.init,
             "--one",
             f"{views},{H},{W}",
         ]
@@ -124,6 +130,7 @@ def main() -> None:
     line = {
         "benchmark": "forward",
         "preset": args.preset,
+        "init": args.init,
         "iters": [8, 2],
         "threads": torch.get_num_threads(),
         "machine": platform.processor() or platform.machine(),

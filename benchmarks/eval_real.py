@@ -194,7 +194,7 @@ def main() -> None:
         t0 = time.perf_counter()
         d = run_gdmvs(spec, pair, args.width, iters)  # type: ignore[arg-type]
         rows[spec] = {**scores(d, pair), "seconds": round(time.perf_counter() - t0, 2)}
-        preds["gdmvs" if len(specs) == 1 else spec.rsplit("/", 1)[-1]] = d
+        preds["gdmvs" if len(specs) == 1 else "/".join(spec.split("/")[-2:])] = d
     if not args.no_sgbm:
         t0 = time.perf_counter()
         d = run_sgbm(pair, args.width)

@@ -769,4 +769,4 @@ def test_from_photos_to_a_cloud_through_colmap_sfm(tmp_path):
     assert len(ratios) >= 6
     scale = float(np.median(ratios))
     rel = np.abs(scale * np.concatenate(preds) / np.concatenate(gts) - 1)
-    assert np.median(rel) < 0.25, np.median(rel)
+    assert np.median(rel) < 0.15, np.median(rel)  # the bundled weights: 0.124

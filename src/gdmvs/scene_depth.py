@@ -639,7 +639,7 @@ def write_colmap_workspace(
         name = scene.names[v]
         write_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", depth)
         d64 = torch.from_numpy(depth.astype(np.float64))
-        n_cam = _camera_normals(d64, torch.from_numpy(np.asarray(scene.K[v])))
+        n_cam = _camera_normals(d64, torch.from_numpy(np.array(scene.K[v], np.float64)))
         normals = torch.where(d64[..., None] > 0, n_cam, 0.0).numpy()
         write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
         dest = ws / "images" / name
@@ -791,7 +791,7 @@ def fuse_scene(
         image_size = _image_size(scene.image_paths[v])
         if size != image_size:
             Ks[v] = scale_intrinsics(
-                torch.from_numpy(np.asarray(scene.K[v], np.float64)),
+                torch.from_numpy(np.array(scene.K[v], np.float64)),
                 size[1] / image_size[1],
                 size[0] / image_size[0],
             ).numpy()

@@ -1,0 +1,63 @@
+"""Draw docs/figures/training_curve.png from a run's log.csv and its real-pair scores.
+
+    python docs/figures/make_training_curve.py runs/real1 docs/figures/training_curve.png
+
+``RUN/log.csv`` is what ``gdmvs train`` writes (held-out AbsRel at the
+training size every ``--eval-every`` steps); ``RUN/curve.jsonl`` holds one
+line per scored checkpoint, ``{"step": N, "real": <eval_real.py output>}``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+
+def main(run: Path, out: Path) -> None:
+    """Draw the two panels from RUN and write them to OUT."""
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    held = [
+        (int(r["step"]), float(r["abs_rel"]), float(r["delta_1.05"])) for r in rows if r["abs_rel"]
+    ]
+    seconds = {int(r["step"]): float(r["seconds"]) for r in rows}
+    real = []
+    for line in (run / "curve.jsonl").read_text().splitlines():
+        d = json.loads(line)
+        (m,) = d["real"]["models"].values()
+        real.append((d["step"], m["abs_rel"], m["median_rel"], m["delta_1.05"]))
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    s, a, med, d105 = zip(*real, strict=True)
+    ax[0].plot(s, a, "o-", label="mean AbsRel")
+    ax[0].plot(s, med, "s-", label="median relative error")
+    ax[0].plot(s, d105, "^-", label="delta < 1.05")
+    ax[0].axhline(0.10, color="grey", ls=":", label="issue target, AbsRel 0.10")
+    ax[0].set_title("real pair (Middlebury Motorcycle, 640 px)")
+    hs, ha, hd = zip(*held, strict=True)
+    ax[1].plot(hs, ha, "o-", label="AbsRel")
+    ax[1].plot(hs, hd, "^-", label="delta < 1.05")
+    ax[1].set_title("4 held-out procedural scenes, 192x256, 3 views")
+    for axis in ax:
+        axis.set_xlabel("step (batch 2)")
+        axis.set_ylim(0, 1)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=8)
+    top = ax[0].secondary_xaxis(
+        "top",
+        functions=(
+            lambda x: x * 2 * seconds[max(seconds)] / max(seconds) / 3600,
+            lambda h: h * 3600 / (2 * seconds[max(seconds)] / max(seconds)),
+        ),
+    )
+    top.set_xlabel("CPU-hours (2 cores)")
+    fig.savefig(out, dpi=80)
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), Path(sys.argv[2]))
