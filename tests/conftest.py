@@ -12,3 +12,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import torch
 
 torch.set_num_threads(1)
+
+
+import pytest  # noqa: E402
+
+from _tiny import TINY  # noqa: E402
+from gdmvs import GDPoseMVS  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_eval_net() -> GDPoseMVS:
+    """The tiny test network, seeded and in eval mode (one per test module)."""
+    torch.manual_seed(0)
+    return GDPoseMVS(TINY).eval()

@@ -17,10 +17,9 @@ H, W = API_H, API_W
 scene = api_scene
 
 
-@pytest.fixture(scope="module")
-def net() -> GDPoseMVS:
-    torch.manual_seed(0)
-    return GDPoseMVS(TINY).eval()
+@pytest.fixture
+def net(tiny_eval_net: GDPoseMVS) -> GDPoseMVS:
+    return tiny_eval_net
 
 
 def test_torch_and_numpy_inputs_agree(net):
