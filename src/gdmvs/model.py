@@ -149,7 +149,7 @@ def pose_static(ref_T_src: Tensor, N: int) -> Tensor:
 def pose_features(
     st: _Stage, depth: Tensor, lam: Tensor, ref_T_src: Tensor, static: Tensor
 ) -> Tensor:
-    """The 3D pose embedding's input per pixel and source (Sec. 3.4), ``(B, S, N, 14)``.
+    """The 3D pose embedding's input per pixel and source (Sec. 3.4), ``(B, S, N, 12)``.
 
     Args:
         st: the stage's geometry.

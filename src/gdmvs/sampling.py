@@ -29,6 +29,31 @@ def feature_pyramid(features: Tensor, levels: int) -> list[Tensor]:
     return out
 
 
+def _sample_at(feats: Tensor, pix: Tensor, stride: int) -> Tensor:
+    """Bilinear samples of a feature map at stage-pixel positions, zeros outside.
+
+    Pixel centres at integers: stage pixel ``u`` is ``(u + 0.5) / s - 0.5`` on
+    a map at ``1 / s`` of the stage (a pyramid level), whose
+    ``align_corners=False`` coordinate is ``2 (u + 0.5) / (s W_l) - 1``.
+    Positions stay float32 (bf16 would move them by up to a pixel), so the
+    features are sampled in float32 too.
+
+    Args:
+        feats: ``(B, C, h_l, w_l)``.
+        pix: ``(B, N, M, 2)`` positions in stage pixels.
+        stride: the map's stride relative to the stage, ``s``.
+
+    Returns:
+        ``(B, C, N, M)`` float32.
+    """
+    hl, wl = feats.shape[-2:]
+    size = torch.tensor([wl * stride, hl * stride], dtype=torch.float32, device=feats.device)
+    grid = 2 * (pix.float() + 0.5) / size - 1
+    return F.grid_sample(
+        feats.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
+    )
+
+
 class EpipolarCost:
     """Correlation of reference features with source features sampled along epipolar lines.
 
@@ -82,17 +107,7 @@ class EpipolarCost:
             steps = self.offsets.to(origin.dtype) * (2**level)
             pos = lam.unsqueeze(-1) + steps  # (B, S, N, M)
             pix = origin.unsqueeze(-2) + pos.unsqueeze(-1) * direction.unsqueeze(-2)
-            # Pixel centres at integers: stage pixel u is (u + 0.5) / 2^l - 0.5 at level l,
-            # whose align_corners=False coordinate is 2 (u + 0.5) / (2^l W_l) - 1.
-            hl, wl = feats.shape[-2:]
-            size = torch.tensor([wl * 2**level, hl * 2**level], dtype=pix.dtype, device=pix.device)
-            grid = 2 * (pix + 0.5) / size - 1
-            # Positions stay float32 (bf16 would move them by up to a pixel), so the
-            # features are sampled, and the cost computed, in float32.
-            grid = grid.reshape(B * S, N, -1, 2).float()
-            sampled = F.grid_sample(
-                feats.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False
-            )
+            sampled = _sample_at(feats, pix.reshape(B * S, N, -1, 2), 2**level)
             sampled = sampled.reshape(B, S, C, N, -1)
             # A broadcast product and sum: as an einsum this is a bmm over N tiny
             # matrices, which is 30x slower on CPU (measured at 64x80 features).
@@ -177,14 +192,8 @@ def epipolar_search(
     t = torch.linspace(0.0, 1.0, samples, dtype=torch.float32, device=src.device)
     lam = lam_lo.float().unsqueeze(-1) + (lam_hi - lam_lo).float().unsqueeze(-1) * t  # (B,S,N,M)
     pix = origin.float().unsqueeze(-2) + lam.unsqueeze(-1) * direction.float().unsqueeze(-2)
-    size = torch.tensor([w, h], dtype=torch.float32, device=src.device)
-    grid = (2 * (pix + 0.5) / size - 1).reshape(B * S, N, samples, 2)
-    sampled = F.grid_sample(
-        src.reshape(B * S, C, h, w).float(),
-        grid,
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=False,
-    ).reshape(B, S, C, N, samples)
+    sampled = _sample_at(src.reshape(B * S, C, h, w), pix.reshape(B * S, N, samples, 2), 1).reshape(
+        B, S, C, N, samples
+    )
     corr = (sampled * ref.float().reshape(B, 1, C, N, 1)).sum(2) / C
     return corr, lam

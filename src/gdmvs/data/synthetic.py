@@ -34,6 +34,7 @@ the scene seed, never from the global RNG. Training seeds are below
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -1117,6 +1118,20 @@ def heldout_scenes(
     return [render_scene(first_seed + i, height, width, num_views) for i in range(n)]
 
 
+@functools.lru_cache(maxsize=1)
+def _augmenter() -> torch.nn.Module:
+    """The kornia pipeline of :func:`photometric_augment`, built once (it keeps no state)."""
+    import kornia.augmentation as KA
+
+    return torch.nn.Sequential(
+        KA.ColorJiggle(0.15, 0.15, 0.15, 0.02, p=0.8),
+        KA.RandomGamma((0.85, 1.2), p=0.5),
+        KA.RandomGaussianBlur((5, 5), (0.1, 1.2), p=0.3),
+        KA.RandomGaussianNoise(std=0.015, p=0.4),
+        KA.RandomJPEG(jpeg_quality=(40.0, 95.0), p=0.3),
+    )
+
+
 def photometric_augment(images: Tensor, seed: int) -> Tensor:
     """Per-view photometric changes a real camera makes, reproducible from ``seed``.
 
@@ -1131,18 +1146,9 @@ def photometric_augment(images: Tensor, seed: int) -> Tensor:
     Returns:
         ``(V, 3, H, W)`` in [0, 1].
     """
-    import kornia.augmentation as KA
-
-    aug = torch.nn.Sequential(
-        KA.ColorJiggle(0.15, 0.15, 0.15, 0.02, p=0.8),
-        KA.RandomGamma((0.85, 1.2), p=0.5),
-        KA.RandomGaussianBlur((5, 5), (0.1, 1.2), p=0.3),
-        KA.RandomGaussianNoise(std=0.015, p=0.4),
-        KA.RandomJPEG(jpeg_quality=(40.0, 95.0), p=0.3),
-    )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        out: Tensor = aug(images)
+        out: Tensor = _augmenter()(images)
     return out.clamp(0.0, 1.0).contiguous()
 
 

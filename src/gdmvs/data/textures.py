@@ -123,6 +123,7 @@ def photo_colour(
             continue
         tex = bank[lv]  # (P, 3, s, s)
         idx = photo[m]
+        rows = m.nonzero()[:, 0]
         grid = torch.stack([2 * u[m] - 1, 2 * v[m] - 1], dim=-1)
         for p in torch.unique(idx).tolist():
             sel = idx == p
@@ -130,6 +131,5 @@ def photo_colour(
             col = F.grid_sample(
                 tex[p : p + 1], g, mode="bilinear", padding_mode="border", align_corners=False
             )
-            rows = m.nonzero()[:, 0][sel]
-            out[rows] = col[0, :, 0].T
+            out[rows[sel]] = col[0, :, 0].T
     return (out * gain).clamp(0.0, 1.0)
