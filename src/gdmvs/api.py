@@ -158,9 +158,6 @@ def _pil_to_array(x: object, arg: str, view: int | None) -> np.ndarray | None:
 def _to_tensor(x: object, arg: str, view: int | None = None) -> Tensor:
     if isinstance(x, Tensor):
         return x
-    pil = _pil_to_array(x, arg, view)
-    if pil is not None:
-        x = pil
     if isinstance(x, np.ndarray):
         if x.dtype == object or not (np.issubdtype(x.dtype, np.number) or x.dtype == bool):
             raise InputTypeError(arg, "a numeric array", x, view)
@@ -346,7 +343,7 @@ def _useful_sources(P: Tensor) -> list[int]:
     baselines = (C[:, 1:] - C[:, :1]).norm(dim=-1)  # (B, S)
     longest = baselines.amax(dim=1, keepdim=True)
     span = C.norm(dim=-1).amax(dim=1, keepdim=True)  # centres' extent, for an absolute floor
-    dead = (longest <= 1e-12 * span.clamp_min(1.0)).squeeze(1) | (longest.squeeze(1) == 0)
+    dead = (longest <= 1e-12 * span.clamp_min(1.0)).squeeze(1)
     if bool(dead.any()):
         raise InputError(
             "poses",
@@ -357,9 +354,9 @@ def _useful_sources(P: Tensor) -> list[int]:
         )
     weak = baselines < ZERO_BASELINE * longest  # (B, S)
     keep = [v + 1 for v in range(P.shape[1] - 1) if not bool(weak[:, v].all())]
-    mixed = weak[:, [k - 1 for k in keep]].any()
-    if bool(mixed):
-        v = int(weak[:, [k - 1 for k in keep]].any(0).nonzero()[0])
+    weak_kept = weak[:, [k - 1 for k in keep]]  # weak in some batch items only
+    if bool(weak_kept.any()):
+        v = int(weak_kept.any(0).nonzero()[0])
         raise InputError(
             "poses",
             "each source away from the reference in every batch item, or in none",

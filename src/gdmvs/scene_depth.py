@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from gdmvs._version import __version__
-from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor
+from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor, world_points
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
 from gdmvs.fusion import FusedCloud, _camera_normals, fuse_depth_maps
 from gdmvs.geometry import scale_intrinsics
@@ -454,46 +454,43 @@ def estimate_scene_depths(
     rank, world = shard if shard is not None else _world_rank()
     _remove_stale_temporaries(out, [keys[v] for v in mine])
 
-    if device is None and model is None:
-        device = _default_device()
-    predictor: DepthPredictor | None = None
-    settings: dict[str, object] = {}
-
-    def predictor_and_settings() -> tuple[DepthPredictor, dict[str, object]]:
-        nonlocal predictor, settings
-        if predictor is None:
-            predictor = DepthPredictor(weights=weights, model=model, device=device)
-            settings = {
-                "weights_sha256": _weights_hash(predictor.model),
-                "max_size": max_size,
-                "iters": list(iters) if iters is not None else None,
-                "num_src": num_src,
-            }
-        return predictor, settings
-
-    todo = []
+    written: list[str] = []
+    failed: list[tuple[str, str]] = []
+    runnable = []
     for v in mine:
-        depth_path, conf_path, preview_path = _paths(out, keys[v])
-        if not overwrite and depth_path.is_file() and conf_path.is_file():
-            meta = _meta_path(out, keys[v])
-            recorded = json.loads(meta.read_text()).get("settings") if meta.is_file() else None
-            if recorded == predictor_and_settings()[1]:
-                if not preview_path.is_file():  # deleted by hand: cheap to redo
-                    save_image(preview_path, _preview(read_pfm(depth_path)))
-                continue
-        if not scene.sources[v]:
+        if scene.sources[v]:
+            runnable.append(v)
+        else:
             warnings.warn(
                 f"{scene.image_paths[v]}: no source view, so no depth; skipped",
                 stacklevel=2,
             )
-            continue
+    if not runnable:
+        return written
+
+    if device is None and model is None:
+        device = _default_device()
+    pred = DepthPredictor(weights=weights, model=model, device=device)
+    sett = {
+        "weights_sha256": _weights_hash(pred.model),
+        "max_size": max_size,
+        "iters": list(iters) if iters is not None else None,
+        "num_src": num_src,
+    }
+    todo = []
+    for v in runnable:
+        depth_path, conf_path, preview_path = _paths(out, keys[v])
+        if not overwrite and depth_path.is_file() and conf_path.is_file():
+            meta = _meta_path(out, keys[v])
+            recorded = json.loads(meta.read_text()).get("settings") if meta.is_file() else None
+            if recorded == sett:
+                if not preview_path.is_file():  # deleted by hand: cheap to redo
+                    save_image(preview_path, _preview(read_pfm(depth_path)))
+                continue
         todo.append(v)
-    written: list[str] = []
-    failed: list[tuple[str, str]] = []
     if not todo:
         return written
 
-    pred, sett = predictor_and_settings()
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
         try:
@@ -574,13 +571,10 @@ def _sample_points(
     """About ``count`` world points ``(P, 3)`` back-projected from a grid of valid pixels."""
     h, w = depth.shape
     step = max(1, int(np.sqrt(h * w / count)))
-    v, u = np.mgrid[step // 2 : h : step, step // 2 : w : step]
-    d = depth[v, u].astype(np.float64)
-    keep = d > 0
-    pix = np.stack([u[keep], v[keep], np.ones(int(keep.sum()))], -1).astype(np.float64)
-    cam = (pix @ np.linalg.inv(K).T) * d[keep][:, None]
-    R, t = pose[:3, :3], pose[:3, 3]
-    return np.asarray((cam - t) @ R)  # R^T (x - t)
+    grid = np.zeros((h, w), bool)
+    grid[step // 2 :: step, step // 2 :: step] = True
+    points, _ = world_points(depth, K, pose, mask=grid)
+    return points
 
 
 def write_colmap_workspace(
@@ -619,7 +613,7 @@ def write_colmap_workspace(
     from gdmvs.io import write_colmap_text
 
     scene = load_scene(scene_dir, format=format)
-    root, _ = _depth_folder(depth_dir)
+    root, conf_dir = _depth_folder(depth_dir)
     out_root = root.parent if root.name == DEPTH_DIR else root
     ws = Path(workspace)
     keys = _scene_keys(scene)
@@ -632,8 +626,8 @@ def write_colmap_workspace(
         mask_path = _mask_path(out_root, key)
         if mask_path.is_file():
             depth = np.where(load_image(mask_path)[..., 0] > 127, depth, 0.0)
-        conf_path = out_root / CONFIDENCE_DIR / f"{key}.pfm"
-        if min_confidence is not None and conf_path.is_file():
+        conf_path = conf_dir / f"{key}.pfm" if conf_dir is not None else None
+        if min_confidence is not None and conf_path is not None and conf_path.is_file():
             depth = np.where(read_pfm(conf_path) >= min_confidence, depth, 0.0)
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         name = scene.names[v]
