@@ -60,6 +60,47 @@ def test_3x4_extrinsics_equal_4x4(net):
     torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
+class _OnAnotherDevice(torch.Tensor):
+    """Stands in for a CUDA tensor on a machine without one.
+
+    Reading its metadata, detaching it and copying it to the CPU work; any other
+    operation raises, as mixing a CUDA tensor with a CPU one would.
+    """
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = getattr(func, "__name__", "")
+        if name in {"__get__", "dim", "size", "is_floating_point", "detach", "__len__"}:
+            return super().__torch_function__(func, types, args, kwargs)
+        if name == "to":
+            devices = [
+                torch.device(a)
+                for a in (*args[1:], *kwargs.values())
+                if isinstance(a, (str, torch.device))
+            ]
+            if not devices:  # a dtype change stays on the device
+                return super().__torch_function__(func, types, args, kwargs)
+            if all(d.type == "cpu" for d in devices):
+                with torch._C.DisableTorchFunctionSubclass():
+                    return func(*args, **kwargs)
+        raise RuntimeError(f"Expected all tensors to be on the same device ({name})")
+
+
+def test_K_and_poses_on_another_device_are_checked_on_the_cpu():
+    # The checks copy K and poses to the CPU before any arithmetic, so poses on a
+    # GPU never meet a CPU tensor (such as an identity built for the R R^T check).
+    images, K, poses = scene()
+    plain = prepare_inputs(images[0], images[1:], K, poses)
+    other_K, other_P = K.as_subclass(_OnAnotherDevice), poses.as_subclass(_OnAnotherDevice)
+    with pytest.raises(RuntimeError, match="same device"):
+        other_P @ poses  # the stand-in behaves like a tensor elsewhere
+    moved = prepare_inputs(images[0], images[1:], other_K, other_P)
+    for a, b in zip(plain[:3], moved[:3], strict=True):
+        assert type(b) is torch.Tensor and b.device.type == "cpu"
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
 def test_batched_calls_refuse_a_3d_K():
     images, K, poses = scene()
     batch = images[None].repeat(3, 1, 1, 1, 1)  # B == V == 3: the ambiguous case

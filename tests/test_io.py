@@ -436,14 +436,10 @@ def test_resize_adjusts_K_for_projection_and_pixels(size: tuple[int, int]) -> No
     u_src, v_src = (uu + 0.5) / sx - 0.5, (vv + 0.5) / sy - 0.5
     inner = (slice(3, size[0] - 3), slice(3, size[1] - 3))
     err = out[inner] - (0.7 * u_src + 0.3 * v_src + 5.0)[inner]
-    if (sx >= 1 and sy >= 1) or size == (24, 32):
-        # Bilinear upsampling and 2x box-like averaging reproduce a ramp exactly.
-        np.testing.assert_allclose(err, 0.0, atol=2e-3)
-    else:
-        # An antialiasing triangle of non-integer width does not reproduce a ramp
-        # exactly, but leaves no shift: the plain u' = s u would shift it by
-        # 0.5 (1 / s - 1) px, here 0.3 px, i.e. 0.2 in value.
-        assert abs(err.mean()) < 0.01 and np.abs(err).max() < 0.1
+    # Bilinear reproduces a ramp exactly: kornia's antialiasing Gaussian is symmetric,
+    # so it leaves a ramp as it is and shifts nothing (the plain u' = s u would shift
+    # it by 0.5 (1 / s - 1) px, up to 0.3 px here, i.e. 0.2 in value).
+    np.testing.assert_allclose(err, 0.0, atol=2e-3)
 
 
 def test_resize_nearest_keeps_values_and_rgb_uint8() -> None:
@@ -735,3 +731,24 @@ def test_ply_reads_list_properties_and_any_element_order(tmp_path: Path) -> None
     cloud = read_ply(path)
     np.testing.assert_array_equal(cloud["xyz"], [[0, 0, 0], [1, 0, 0], [0, 1, 0]])
     assert set(cloud) == {"xyz"}
+
+
+def test_resize_antialiases_when_shrinking() -> None:
+    # A one-pixel checkerboard shrunk 4x: without a low-pass filter first, bilinear
+    # sampling aliases it into a pattern of full contrast; kornia's Gaussian leaves grey.
+    v, u = np.mgrid[0:64, 0:96]
+    board = ((u + v) % 2).astype(np.float32)
+    for resample in ("bilinear", "bicubic", "box"):
+        out, _ = resize_with_intrinsics(board, K_TEST, (16, 24), resample)  # type: ignore[arg-type]
+        inner = out[2:-2, 2:-2]
+        assert abs(inner.mean() - 0.5) < 0.01 and inner.std() < 0.02, resample
+    # uint8 RGB comes back as uint8, rounded, with the same size and channel count.
+    rgb = np.repeat((board * 255).astype(np.uint8)[..., None], 3, axis=2)
+    small, _ = resize_with_intrinsics(rgb, K_TEST, (16, 24))
+    assert small.dtype == np.uint8 and small.shape == (16, 24, 3)
+    assert np.abs(small[2:-2, 2:-2].astype(int) - 128).max() <= 6
+
+
+def test_resize_rejects_unknown_filter_even_at_same_size() -> None:
+    with pytest.raises(InputError, match="resample"):
+        resize_with_intrinsics(np.zeros((4, 4)), K_TEST, (4, 4), "cubic")  # type: ignore[arg-type]

@@ -294,9 +294,7 @@ def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
     import torch
     from kornia.geometry.conversions import rotation_matrix_to_quaternion
 
-    q: np.ndarray = rotation_matrix_to_quaternion(
-        torch.from_numpy(np.array(R, np.float64))
-    ).numpy()
+    q: np.ndarray = rotation_matrix_to_quaternion(torch.from_numpy(np.array(R, np.float64))).numpy()
     q = q / np.linalg.norm(q)
     return q if q[0] >= 0 else -q
 

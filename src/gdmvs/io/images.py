@@ -11,11 +11,13 @@ principal point by ``(-left, -top)``.
 from __future__ import annotations
 
 import os
-from typing import Literal
+from typing import Literal, get_args
 
+import kornia
 import numpy as np
 import numpy.typing as npt
 import torch
+import torch.nn.functional as F
 
 from gdmvs.errors import InputError, InputTypeError
 from gdmvs.geometry import scale_intrinsics
@@ -113,9 +115,12 @@ def resize_with_intrinsics(
 
     ``"nearest"`` picks, for each output pixel, the input pixel whose area holds
     the output pixel's centre, and works on any dtype and channel count (use it
-    for depth maps: it never mixes valid and invalid depths). The other filters
-    go through pillow (antialiased when shrinking) and accept uint8 or float
-    images; float images are filtered per channel in float32.
+    for depth maps: it never mixes valid and invalid depths). ``"bilinear"`` and
+    ``"bicubic"`` go through kornia's resize, antialiased when shrinking (a
+    Gaussian of sigma ``(1/s - 1) / 2`` input pixels first, symmetric, so it
+    moves nothing); ``"box"`` averages the input pixels each output pixel covers
+    (exact for integer factors); ``"lanczos"`` goes through pillow. All of them
+    filter in float32 and round integer images back to their dtype.
 
     Args:
         image: ``(H, W)`` or ``(H, W, C)``.
@@ -139,6 +144,8 @@ def resize_with_intrinsics(
     a = _as_image_array(image)
     Km = as_matrices(K, "K", (3, 3))[0]
     out_h, out_w = _as_size(size, "size")
+    if resample not in get_args(Resample):
+        raise InputError("resample", f"one of {', '.join(get_args(Resample))}", repr(resample))
     h, w = a.shape[:2]
     sx, sy = out_w / w, out_h / h
     K2 = scale_intrinsics(torch.from_numpy(np.array(Km, np.float64)), sx, sy).numpy()
@@ -148,7 +155,9 @@ def resize_with_intrinsics(
         rows = np.minimum(((np.arange(out_h) + 0.5) / sy).astype(np.int64), h - 1)
         cols = np.minimum(((np.arange(out_w) + 0.5) / sx).astype(np.int64), w - 1)
         return np.ascontiguousarray(a[rows[:, None], cols[None, :]]), K2
-    return _pil_resize(a, (out_h, out_w), resample), K2
+    if resample == "lanczos":
+        return _pil_resize(a, (out_h, out_w), resample), K2
+    return _kornia_resize(a, (out_h, out_w), resample), K2
 
 
 def crop_with_intrinsics(
@@ -229,26 +238,38 @@ def _as_uint8(image: npt.ArrayLike, arg: str) -> npt.NDArray[np.uint8]:
     return np.ascontiguousarray(a.astype(np.uint8))
 
 
+def _kornia_resize(a: np.ndarray, size: tuple[int, int], resample: str) -> np.ndarray:
+    modes = {"bilinear": "bilinear", "bicubic": "bicubic", "box": "area"}
+    chans = a[..., None] if a.ndim == 2 else a
+    x = torch.from_numpy(np.ascontiguousarray(chans, dtype=np.float32)).permute(2, 0, 1)[None]
+    if modes[resample] == "area":
+        y = F.interpolate(x, size=size, mode="area")
+    else:
+        y = kornia.geometry.transform.resize(
+            x, size, interpolation=modes[resample], align_corners=False, antialias=True
+        )
+    out = y[0].permute(1, 2, 0).numpy()
+    out = out[..., 0] if a.ndim == 2 else out
+    return _back_to_dtype(out, a.dtype)
+
+
+def _back_to_dtype(out: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    if dtype.kind == "f":
+        return np.ascontiguousarray(out.astype(dtype))
+    info = np.iinfo(dtype)
+    return np.ascontiguousarray(np.clip(np.round(out), info.min, info.max).astype(dtype))
+
+
 def _pil_resize(a: np.ndarray, size: tuple[int, int], resample: str) -> np.ndarray:
-    pil = require("PIL.Image", "resize_with_intrinsics")
-    filters = {
-        "bilinear": pil.Resampling.BILINEAR,
-        "bicubic": pil.Resampling.BICUBIC,
-        "lanczos": pil.Resampling.LANCZOS,
-        "box": pil.Resampling.BOX,
-    }
-    if resample not in filters:
-        raise InputError("resample", f"one of nearest, {', '.join(filters)}", repr(resample))
+    # Lanczos only: kornia has no Lanczos kernel. Each channel is filtered in float32.
+    pil = require("PIL.Image", f"resize_with_intrinsics(resample={resample!r})")
     out_h, out_w = size
-    if a.dtype == np.uint8 and (a.ndim == 2 or a.shape[2] in (3, 4)):
-        return np.array(pil.fromarray(a).resize((out_w, out_h), filters[resample]))
-    # Other dtypes and channel counts: filter each channel as a float32 image.
     chans = a[..., None] if a.ndim == 2 else a
     out = np.stack(
         [
             np.asarray(
                 pil.fromarray(np.ascontiguousarray(chans[..., c], dtype=np.float32)).resize(
-                    (out_w, out_h), filters[resample]
+                    (out_w, out_h), pil.Resampling.LANCZOS
                 )
             )
             for c in range(chans.shape[2])
@@ -256,7 +277,4 @@ def _pil_resize(a: np.ndarray, size: tuple[int, int], resample: str) -> np.ndarr
         axis=-1,
     )
     out = out[..., 0] if a.ndim == 2 else out
-    if a.dtype.kind == "f":
-        return out.astype(a.dtype)
-    info = np.iinfo(a.dtype)
-    return np.clip(np.round(out), info.min, info.max).astype(a.dtype)
+    return _back_to_dtype(out, a.dtype)
