@@ -22,6 +22,7 @@ from gdmvs.fusion import (
     check_geometric_consistency,
     filter_depth,
     fuse_depth_maps,
+    iter_fused_clouds,
 )
 
 H, W = 24, 32
@@ -440,6 +441,42 @@ def test_fuse_loader_matches_sequences_and_bounds_memory(scene):
     assert len(calls) == 4 + 1 + 1 + 1 + 1
     gc.collect()
     assert all(r() is None for r in alive)
+
+
+def test_iter_fused_clouds_streams_the_same_points_view_by_view(scene):
+    ring = [[(i - 1) % 5, (i + 1) % 5, (i + 2) % 5] for i in range(5)]
+    whole = fuse_depth_maps(
+        list(scene["depths"]),
+        scene["images"],
+        K,
+        scene["poses"],
+        ring,
+        min_consistent=2,
+        normals=True,
+        progress=False,
+    )
+    calls: list[int] = []
+
+    def load(view: int):
+        calls.append(view)
+        return scene["depths"][view], None, scene["images"][view]
+
+    chunks = iter_fused_clouds(
+        load, None, K, scene["poses"], ring, min_consistent=2, normals=True, progress=False
+    )
+    first = next(chunks)
+    # Only the first reference and its sources are read before its points arrive.
+    assert sorted(calls) == sorted([0, *ring[0]])
+    assert set(first.view_index.tolist()) == {0} and first.normals is not None
+    rest = list(chunks)
+    assert len(rest) == 4
+    parts = [first, *rest]
+    np.testing.assert_array_equal(np.concatenate([c.xyz for c in parts]), whole.xyz)
+    np.testing.assert_array_equal(np.concatenate([c.normals for c in parts]), whole.normals)
+    np.testing.assert_array_equal(np.concatenate([c.view_index for c in parts]), whole.view_index)
+    # Arguments are checked when the iterator is made, not at the first view.
+    with pytest.raises(InputError, match="min_consistent"):
+        iter_fused_clouds(load, None, K, scene["poses"], ring, min_consistent=-1)
 
 
 def test_fuse_sources_mapping_empty_and_progress(scene, capsys):

@@ -14,6 +14,7 @@ from gdmvs.io import (
     COLMAP_PIXEL_OFFSET,
     ColmapModel,
     DepthLine,
+    PlyWriter,
     SceneFormatError,
     atomic_write,
     crop_with_intrinsics,
@@ -752,3 +753,32 @@ def test_resize_antialiases_when_shrinking() -> None:
 def test_resize_rejects_unknown_filter_even_at_same_size() -> None:
     with pytest.raises(InputError, match="resample"):
         resize_with_intrinsics(np.zeros((4, 4)), K_TEST, (4, 4), "cubic")  # type: ignore[arg-type]
+
+
+def test_ply_writer_in_chunks_equals_one_write(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(1000, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (1000, 3), dtype=np.uint8)
+    nrm = rng.normal(size=(1000, 3)).astype(np.float32)
+    write_ply(tmp_path / "one.ply", xyz, rgb, nrm)
+    with PlyWriter(tmp_path / "chunks.ply", rgb=True, normals=True) as ply:
+        for a, b in [(0, 1), (1, 1), (1, 400), (400, 1000)]:  # an empty chunk too
+            ply.write(xyz[a:b], rgb[a:b], nrm[a:b])
+    assert ply.count == 1000
+    assert (tmp_path / "chunks.ply").read_bytes() == (tmp_path / "one.ply").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["chunks.ply", "one.ply"]
+
+
+def test_ply_writer_leaves_nothing_on_failure(tmp_path: Path) -> None:
+    path = tmp_path / "c.ply"
+    with pytest.raises(InputError, match="rgb"), PlyWriter(path, rgb=True) as ply:
+        ply.write(np.zeros((2, 3)), np.zeros((2, 3), np.uint8))
+        ply.write(np.zeros((2, 3)))  # colours were declared
+    assert list(tmp_path.iterdir()) == []
+    write_ply(path, np.ones((1, 3)))
+    with pytest.raises(InputError, match="xyz"), PlyWriter(path) as ply:
+        ply.write(np.full((1, 3), np.nan))
+    assert read_ply(path)["xyz"].tolist() == [[1.0, 1.0, 1.0]]  # the old file stays
+    assert [p.name for p in tmp_path.iterdir()] == ["c.ply"]
+    with pytest.raises(InputError, match="normals"), PlyWriter(path) as ply:
+        ply.write(np.zeros((1, 3)), normals=np.zeros((1, 3)))  # not declared

@@ -18,6 +18,7 @@ from gdmvs.api import DepthPredictor
 from gdmvs.cli import main
 from gdmvs.data.synthetic import render_scene
 from gdmvs.errors import InputError
+from gdmvs.fusion import fuse_depth_maps
 from gdmvs.io import (
     load_image,
     load_scene,
@@ -436,13 +437,26 @@ def test_fusing_ground_truth_depth_recovers_the_surface(scene, tmp_path, synth):
             write_pfm(tmp_path / "gt" / "depth" / f"{view_key(name)}.pfm", synth.depths[v].numpy())
         depth_dir = tmp_path / "gt"
     ply = tmp_path / "cloud.ply"
-    cloud = fuse_scene(scene, depth_dir, ply, min_consistent=2, progress=False)
+    fused = fuse_scene(scene, depth_dir, ply, min_consistent=2, progress=False)
     data = read_ply(ply)
-    assert len(cloud) > 0.5 * V * H * W
-    np.testing.assert_array_equal(data["xyz"], cloud.xyz)
-    np.testing.assert_array_equal(data["rgb"], cloud.rgb)
-    assert "normals" not in data or data["normals"] is None
-    _check_cloud(cloud.xyz, synth, min_consistent=2)
+    assert fused.path == ply and len(fused) > 0.5 * V * H * W
+    assert data["xyz"].shape == (len(fused), 3) and data["rgb"].shape == (len(fused), 3)
+    assert "normals" not in data
+    _check_cloud(data["xyz"], synth, min_consistent=2)
+    # The streamed file holds what the in-memory fusion gives, point for point.
+    cams = load_scene(scene, num_src=10)
+    whole = fuse_depth_maps(
+        [synth.depths[v].numpy() for v in range(V)],
+        [load_image(p) for p in cams.image_paths],
+        cams.K,
+        cams.poses,
+        dict(enumerate(cams.sources)),
+        min_consistent=2,
+        progress=False,
+    )
+    np.testing.assert_allclose(data["xyz"], whole.xyz, atol=1e-4)
+    np.testing.assert_array_equal(data["rgb"], whole.rgb)
+    assert fused.points_per_view == {v: int((whole.view_index == v).sum()) for v in range(V)}
 
 
 def test_fusing_depth_at_another_resolution(mvsnet_scene, tmp_path):
@@ -450,11 +464,11 @@ def test_fusing_depth_at_another_resolution(mvsnet_scene, tmp_path):
     half = render_scene(3, H // 2, W // 2, num_views=V, rig="ring", scale=1.0)
     for v in range(V):
         write_pfm(tmp_path / "half" / f"{v:08d}.pfm", half.depths[v].numpy())
-    cloud = fuse_scene(
+    fused = fuse_scene(
         mvsnet_scene, tmp_path / "half", tmp_path / "c.ply", min_consistent=2, progress=False
     )
-    assert len(cloud) > 0.5 * V * (H // 2) * (W // 2)
-    _check_cloud(cloud.xyz, half, min_consistent=2)
+    assert len(fused) > 0.5 * V * (H // 2) * (W // 2)
+    _check_cloud(read_ply(fused.path)["xyz"], half, min_consistent=2)
 
 
 def test_fuse_reads_confidence_and_writes_normals(mvsnet_scene, tmp_path, synth):
@@ -463,19 +477,21 @@ def test_fuse_reads_confidence_and_writes_normals(mvsnet_scene, tmp_path, synth)
         write_pfm(out / "depth" / f"{v:08d}.pfm", synth.depths[v].numpy())
         write_pfm(out / "confidence" / f"{v:08d}.pfm", np.full((H, W), 0.0 if v == 0 else 0.9))
     ply = tmp_path / "c.ply"
-    cloud = fuse_scene(
+    fused = fuse_scene(
         mvsnet_scene, out, ply, min_consistent=1, min_confidence=0.5, normals=True, progress=False
     )
-    assert sorted(set(cloud.view_index.tolist())) == [1, 2, 3, 4]
+    assert fused.normals and fused.points_per_view[0] == 0
+    assert all(fused.points_per_view[v] > 0 for v in range(1, V))
     normals = read_ply(ply)["normals"]
+    assert normals.shape == (len(fused), 3)
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
 
 
 def test_fuse_with_nothing_consistent_writes_an_empty_cloud(mvsnet_scene, tmp_path):
     # Every view has V - 1 sources, so demanding V consistent ones keeps nothing.
     ply = tmp_path / "empty.ply"
-    cloud = fuse_scene(mvsnet_scene, mvsnet_scene / "depths", ply, min_consistent=V, progress=False)
-    assert len(cloud) == 0
+    fused = fuse_scene(mvsnet_scene, mvsnet_scene / "depths", ply, min_consistent=V, progress=False)
+    assert len(fused) == 0
     assert read_ply(ply)["xyz"].shape == (0, 3)
 
 

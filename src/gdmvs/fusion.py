@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import functools
 import warnings
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -43,8 +43,10 @@ __all__ = [
     "FusedCloud",
     "ViewLoader",
     "check_geometric_consistency",
+    "concatenate_clouds",
     "filter_depth",
     "fuse_depth_maps",
+    "iter_fused_clouds",
 ]
 
 ArrayLike = torch.Tensor | np.ndarray
@@ -830,10 +832,11 @@ def fuse_depth_maps(
     pixels are back-projected with the averaged depth into world coordinates
     and coloured from the reference image.
 
-    Memory stays bounded: pass a loader ``load(view) -> (depth, confidence or
-    None, image)`` instead of sequences, and only the views of the current
-    reference and its sources are held (views shared with the previous
-    reference are kept, not reloaded).
+    The cloud is held whole; :func:`iter_fused_clouds` yields it one reference
+    view at a time instead. Input memory stays bounded: pass a loader
+    ``load(view) -> (depth, confidence or None, image)`` instead of sequences,
+    and only the views of the current reference and its sources are held
+    (views shared with the previous reference are kept, not reloaded).
 
     Args:
         depths: ``V`` depth maps ``(H, W)`` (tensors or arrays), or a loader
@@ -877,46 +880,173 @@ def fuse_depth_maps(
         >>> bool(np.allclose(cloud.xyz[:, 2], 2.0)), np.bincount(cloud.view_index).tolist()
         (True, [24, 24, 24])
     """
+    parts = list(
+        iter_fused_clouds(
+            depths,
+            images,
+            Ks,
+            poses,
+            sources,
+            confidences=confidences,
+            min_consistent=min_consistent,
+            max_reproj_px=max_reproj_px,
+            max_rel_depth=max_rel_depth,
+            min_confidence=min_confidence,
+            normals=normals,
+            progress=progress,
+        )
+    )
+    return concatenate_clouds(parts, normals=normals)
+
+
+class _FusionPlan(NamedTuple):
+    loader: ViewLoader
+    refs: list[tuple[int, list[int]]]
+    K64: torch.Tensor
+    P64: torch.Tensor
+    min_consistent: int
+    max_reproj_px: float
+    max_rel_depth: float
+    min_confidence: float | None
+
+
+def _fusion_plan(
+    depths: Sequence[ArrayLike] | ViewLoader,
+    images: Sequence[ArrayLike] | None,
+    Ks: ArrayLike,
+    poses: ArrayLike,
+    sources: Sequence[Sequence[int]] | Mapping[int, Sequence[int]] | None,
+    confidences: Sequence[ArrayLike | None] | None,
+    min_consistent: int,
+    max_reproj_px: float,
+    max_rel_depth: float,
+    min_confidence: float | None,
+) -> _FusionPlan:
+    """Check every argument once, up front; the cameras in float64 on the CPU."""
     _check_thresholds(min_consistent, max_reproj_px, max_rel_depth, min_confidence)
     P_in = _as_tensor(poses, "poses")
     num_views = check_shape(P_in, "poses", ("V", 4, 4))["V"]
     loader = _as_loader(depths, images, confidences, num_views)
     refs = _references(sources, num_views)
-    # Validate the cameras once, up front; each reference gets them in its depth's dtype.
     K64, P64 = _cameras(Ks, P_in, torch.float64, torch.device("cpu"))
-    cache = _ViewCache(loader)
-    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray | None, int]] = []
-    for ref, srcs in tqdm(refs, desc="fusion", unit="view", disable=not progress):
-        cache.keep_only({ref, *srcs})
-        parts.append(
-            (
-                *_fuse_reference(
-                    cache,
-                    ref,
-                    srcs,
-                    K64,
-                    P64,
-                    int(min_consistent),
-                    max_reproj_px,
-                    max_rel_depth,
-                    min_confidence,
-                    normals,
-                ),
+    return _FusionPlan(
+        loader, refs, K64, P64, int(min_consistent), max_reproj_px, max_rel_depth, min_confidence
+    )
+
+
+def _fused_views(plan: _FusionPlan, normals: bool, progress: bool) -> Iterator[FusedCloud]:
+    cache = _ViewCache(plan.loader)
+    try:
+        for ref, srcs in tqdm(plan.refs, desc="fusion", unit="view", disable=not progress):
+            cache.keep_only({ref, *srcs})
+            xyz, rgb, nrm = _fuse_reference(
+                cache,
                 ref,
+                srcs,
+                plan.K64,
+                plan.P64,
+                plan.min_consistent,
+                plan.max_reproj_px,
+                plan.max_rel_depth,
+                plan.min_confidence,
+                normals,
             )
-        )
-    cache.keep_only(set())
+            yield FusedCloud(xyz, rgb, nrm, np.full(len(xyz), ref, dtype=np.int64))
+    finally:
+        cache.keep_only(set())
+
+
+def concatenate_clouds(clouds: Sequence[FusedCloud], *, normals: bool) -> FusedCloud:
+    """One :class:`FusedCloud` from several, in order (an empty one from none).
+
+    Args:
+        clouds: the parts; each has normals exactly when ``normals`` is set.
+        normals: whether the result has normals.
+
+    Example:
+        >>> a = FusedCloud(np.zeros((2, 3), np.float32), np.zeros((2, 3), np.uint8),
+        ...                None, np.array([0, 0]))
+        >>> len(concatenate_clouds([a, a], normals=False))
+        4
+        >>> concatenate_clouds([], normals=True).normals.shape
+        (0, 3)
+    """
 
     def cat(parts: list[np.ndarray], shape: tuple[int, ...], dtype: type) -> np.ndarray:
         return np.concatenate(parts, axis=0) if parts else np.zeros(shape, dtype)
 
-    xyz_parts = [p[0] for p in parts]
-    rgb_parts = [p[1] for p in parts]
-    normal_parts = [p[2] for p in parts if p[2] is not None]
-    index_parts = [np.full(len(p[0]), p[3], dtype=np.int64) for p in parts]
     return FusedCloud(
-        xyz=cat(xyz_parts, (0, 3), np.float32),
-        rgb=cat(rgb_parts, (0, 3), np.uint8),
-        normals=cat(normal_parts, (0, 3), np.float32) if normals else None,
-        view_index=cat(index_parts, (0,), np.int64),
+        xyz=cat([c.xyz for c in clouds], (0, 3), np.float32),
+        rgb=cat([c.rgb for c in clouds], (0, 3), np.uint8),
+        normals=(
+            cat([c.normals for c in clouds if c.normals is not None], (0, 3), np.float32)
+            if normals
+            else None
+        ),
+        view_index=cat([c.view_index for c in clouds], (0,), np.int64),
     )
+
+
+def iter_fused_clouds(
+    depths: Sequence[ArrayLike] | ViewLoader,
+    images: Sequence[ArrayLike] | None,
+    Ks: ArrayLike,
+    poses: ArrayLike,
+    sources: Sequence[Sequence[int]] | Mapping[int, Sequence[int]] | None = None,
+    *,
+    confidences: Sequence[ArrayLike | None] | None = None,
+    min_consistent: int = 3,
+    max_reproj_px: float = 1.0,
+    max_rel_depth: float = 0.01,
+    min_confidence: float | None = None,
+    normals: bool = False,
+    progress: bool = True,
+) -> Iterator[FusedCloud]:
+    """Filter each reference depth map and yield its surviving points, one view at a time.
+
+    The streaming form of :func:`fuse_depth_maps` (same arguments, same
+    points in the same order): one :class:`FusedCloud` per reference view, so
+    a caller can write a cloud of any size with bounded memory, e.g. into a
+    :class:`gdmvs.io.PlyWriter`. Arguments are checked before the first
+    view is yielded.
+
+    Args:
+        depths: as for :func:`fuse_depth_maps`, and likewise every other argument.
+        images: see :func:`fuse_depth_maps`.
+        Ks: see :func:`fuse_depth_maps`.
+        poses: see :func:`fuse_depth_maps`.
+        sources: see :func:`fuse_depth_maps`.
+        confidences: see :func:`fuse_depth_maps`.
+        min_consistent: see :func:`fuse_depth_maps`.
+        max_reproj_px: see :func:`fuse_depth_maps`.
+        max_rel_depth: see :func:`fuse_depth_maps`.
+        min_confidence: see :func:`fuse_depth_maps`.
+        normals: see :func:`fuse_depth_maps`.
+        progress: see :func:`fuse_depth_maps`.
+
+    Yields:
+        :class:`FusedCloud` of one reference view (``view_index`` all equal to
+        it; possibly empty), in the order of ``sources``.
+
+    Example:
+        >>> K = torch.tensor([[10.0, 0, 3], [0, 10.0, 2], [0, 0, 1]])
+        >>> poses = torch.eye(4).repeat(3, 1, 1); poses[1, 0, 3] = 0.1; poses[2, 1, 3] = 0.1
+        >>> depths = [torch.full((5, 7), 2.0)] * 3
+        >>> images = [np.full((5, 7, 3), 200, np.uint8)] * 3
+        >>> chunks = iter_fused_clouds(depths, images, K, poses, min_consistent=2, progress=False)
+        >>> [len(c) for c in chunks]
+        [24, 24, 24]
+    """
+    checked = _fusion_plan(
+        depths,
+        images,
+        Ks,
+        poses,
+        sources,
+        confidences,
+        min_consistent,
+        max_reproj_px,
+        max_rel_depth,
+        min_confidence,
+    )
+    return _fused_views(checked, normals, progress)

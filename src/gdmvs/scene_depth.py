@@ -29,8 +29,10 @@ failures.
 
 :func:`fuse_scene` reads those depth maps back, one reference and its sources
 at a time, filters them by geometric consistency and writes one coloured PLY
-cloud (:func:`gdmvs.fusion.fuse_depth_maps`). :func:`evaluate_depth_maps`
-scores a folder of depth maps against a ground-truth folder.
+cloud view by view (:func:`gdmvs.fusion.iter_fused_clouds` into a
+:class:`gdmvs.io.PlyWriter`), so neither input nor output is ever held whole.
+:func:`evaluate_depth_maps` scores a folder of depth maps against a
+ground-truth folder.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ import json
 import os
 import re
 import warnings
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -51,9 +54,10 @@ from tqdm.auto import tqdm
 from gdmvs._version import __version__
 from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor, world_points
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
-from gdmvs.fusion import FusedCloud, _camera_normals, fuse_depth_maps
+from gdmvs.fusion import _camera_normals, iter_fused_clouds
 from gdmvs.geometry import scale_intrinsics
 from gdmvs.io import (
+    PlyWriter,
     Scene,
     SceneFormatError,
     load_image,
@@ -62,7 +66,6 @@ from gdmvs.io import (
     resize_with_intrinsics,
     save_image,
     write_pfm,
-    write_ply,
 )
 from gdmvs.io._atomic import atomic_write
 from gdmvs.io._common import require
@@ -72,6 +75,7 @@ from gdmvs.metrics import depth_metrics
 from gdmvs.model import GDPoseMVS
 
 __all__ = [
+    "FusedFile",
     "SceneDepthError",
     "estimate_scene_depths",
     "evaluate_depth_maps",
@@ -91,6 +95,30 @@ DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR = (
     "mask",
 )
 """Sub-folders of an output folder of :func:`estimate_scene_depths`."""
+
+
+@dataclass(frozen=True)
+class FusedFile:
+    """What :func:`fuse_scene` wrote (the points themselves stay on disk).
+
+    Attributes:
+        path: the PLY file.
+        points_per_view: reference view index -> number of its points, in
+            the file's order (views that kept nothing included, with 0).
+        normals: whether the file has normals.
+
+    Example:
+        >>> f = FusedFile(Path("c.ply"), {0: 3, 2: 5}, normals=False)
+        >>> len(f)
+        8
+    """
+
+    path: Path
+    points_per_view: dict[int, int]
+    normals: bool
+
+    def __len__(self) -> int:
+        return sum(self.points_per_view.values())
 
 
 class SceneDepthError(GdmvsError):
@@ -715,7 +743,7 @@ def fuse_scene(
     min_confidence: float | None = None,
     normals: bool = False,
     progress: bool = True,
-) -> FusedCloud:
+) -> FusedFile:
     """Fuse a scene's depth maps into one coloured point cloud and write it as PLY.
 
     The cameras and view selection come from the scene folder
@@ -725,7 +753,9 @@ def fuse_scene(
     :func:`view_key`, e.g. an MVSNet scene's ground-truth ``depths/``). Views
     without a depth map take no part. A depth map of another size than its
     image is fused at its own size: the image and ``K`` are resized to it.
-    Only the current reference view and its sources are held in memory.
+    Only the current reference view, its sources and its own points are held
+    in memory; the cloud goes to the file view by view, and nothing is left at
+    ``out_ply`` if the run fails.
 
     Args:
         scene_dir: the scene folder, as for :func:`estimate_scene_depths`.
@@ -742,7 +772,9 @@ def fuse_scene(
         progress: show a tqdm bar over reference views.
 
     Returns:
-        The fused cloud (also written to ``out_ply``), world coordinates.
+        :class:`FusedFile`: the path and the point count of each reference
+        view (read the points with :func:`gdmvs.io.read_ply`; world
+        coordinates).
 
     Raises:
         FileNotFoundError: when ``scene_dir`` or ``depth_dir`` does not exist.
@@ -758,9 +790,9 @@ def fuse_scene(
         >>> root = Path(tempfile.mkdtemp())
         >>> images = s.images.permute(0, 2, 3, 1).numpy()
         >>> write_mvsnet_scene(root, images, s.K.numpy(), s.poses.numpy(), depths=s.depths.numpy())
-        >>> cloud = fuse_scene(root, root / "depths", root / "cloud.ply", min_consistent=1,
+        >>> fused = fuse_scene(root, root / "depths", root / "cloud.ply", min_consistent=1,
         ...                    progress=False)
-        >>> len(cloud) > 1000, read_ply(root / "cloud.ply")["xyz"].shape == cloud.xyz.shape
+        >>> len(fused) > 1000, read_ply(fused.path)["xyz"].shape == (len(fused), 3)
         (True, True)
     """
     scene = load_scene(scene_dir, format=format, num_src=num_src)
@@ -812,7 +844,7 @@ def fuse_scene(
             image = resize_with_intrinsics(image, scene.K[view], depth.shape, "bilinear")[0]
         return depth, conf, image
 
-    cloud = fuse_depth_maps(
+    chunks = iter_fused_clouds(
         load,
         None,
         Ks,
@@ -825,8 +857,12 @@ def fuse_scene(
         normals=normals,
         progress=progress,
     )
-    write_ply(out_ply, cloud.xyz, cloud.rgb, cloud.normals)
-    return cloud
+    counts: dict[int, int] = {}
+    with PlyWriter(out_ply, rgb=True, normals=normals) as ply:
+        for ref, chunk in zip(sources, chunks, strict=True):
+            ply.write(chunk.xyz, chunk.rgb, chunk.normals)
+            counts[ref] = len(chunk)
+    return FusedFile(Path(out_ply), counts, normals)
 
 
 # --------------------------------------------------------------------------- #

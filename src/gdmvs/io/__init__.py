@@ -63,7 +63,7 @@ from gdmvs.io.mvsnet import (  # noqa: E402
     write_pair,
 )
 from gdmvs.io.pfm import read_pfm, write_pfm  # noqa: E402
-from gdmvs.io.ply import read_ply, write_ply  # noqa: E402
+from gdmvs.io.ply import PlyWriter, read_ply, write_ply  # noqa: E402
 from gdmvs.io.scene import Scene, detect_format, load_scene  # noqa: E402
 
 __all__ = [
@@ -72,6 +72,7 @@ __all__ = [
     "DepthLine",
     "MVSNetCamera",
     "MVSNetScene",
+    "PlyWriter",
     "Scene",
     "SceneFormatError",
     "atomic_write",

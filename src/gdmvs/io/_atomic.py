@@ -15,7 +15,26 @@ import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_write"]
+__all__ = ["atomic_write", "temporary_beside"]
+
+
+def temporary_beside(path: str | os.PathLike[str]) -> Path:
+    """Create an empty, uniquely named temporary file beside ``path``; return its path.
+
+    The name is ``.<stem>.<12 hex digits>.tmp<suffix>``, the pattern that
+    ``gdmvs depth`` sweeps away after a killed run. Parent folders are created
+    when missing; the caller removes or renames the file.
+    """
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        tmp = dest.with_name(f".{dest.stem}.{secrets.token_hex(6)}.tmp{dest.suffix}")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:  # pragma: no cover - 48 random bits collided
+            continue
+        os.close(fd)
+        return tmp
 
 
 @contextlib.contextmanager
@@ -52,15 +71,7 @@ def atomic_write(path: str | os.PathLike[str]) -> Iterator[Path]:
         ['a.txt']
     """
     dest = Path(path)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    while True:
-        tmp = dest.with_name(f".{dest.stem}.{secrets.token_hex(6)}.tmp{dest.suffix}")
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-        except FileExistsError:  # pragma: no cover - 48 random bits collided
-            continue
-        os.close(fd)
-        break
+    tmp = temporary_beside(dest)
     try:
         yield tmp
         os.replace(tmp, dest)

@@ -10,6 +10,9 @@ order, with list properties (faces, or lists on the vertices) ignored.
 from __future__ import annotations
 
 import os
+import shutil
+import types
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,10 +20,10 @@ import numpy.typing as npt
 
 from gdmvs.errors import InputError, InputTypeError
 from gdmvs.io import SceneFormatError
-from gdmvs.io._atomic import atomic_write
+from gdmvs.io._atomic import atomic_write, temporary_beside
 from gdmvs.io._common import require
 
-__all__ = ["read_ply", "write_ply"]
+__all__ = ["PlyWriter", "read_ply", "write_ply"]
 
 
 def _plyfile() -> Any:
@@ -37,6 +40,146 @@ def _points(x: npt.ArrayLike | None, arg: str, n: int | None) -> np.ndarray | No
         want = "(N, 3)" if n is None else f"({n}, 3)"
         raise InputError(arg, f"shape {want}", str(a.shape))
     return a
+
+
+def _vertex_dtype(rgb: bool, normals: bool) -> np.dtype:
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if rgb:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    return np.dtype(fields)
+
+
+def _vertex_records(
+    xyz: npt.ArrayLike, rgb: npt.ArrayLike | None, normals: npt.ArrayLike | None
+) -> np.ndarray:
+    """Checked ``(N,)`` structured vertex records, little-endian, as PLY stores them."""
+    pts = _points(xyz, "xyz", None)
+    if pts is None:
+        raise InputTypeError("xyz", "a real-valued (N, 3) array", xyz)
+    n = pts.shape[0]
+    if not np.isfinite(pts).all():
+        raise InputError("xyz", "finite positions", "NaN or Inf")
+    cols = _points(rgb, "rgb", n)
+    nrm = _points(normals, "normals", n)
+    if cols is not None:
+        if cols.dtype.kind == "f":
+            if (cols < 0.0).any() or (cols > 1.0).any():
+                raise InputError("rgb", "uint8, or float in [0, 1]", "floats outside [0, 1]")
+            cols = np.round(cols * 255.0)
+        elif (cols < 0).any() or (cols > 255).any():
+            raise InputError("rgb", "values in [0, 255]", f"[{cols.min()}, {cols.max()}]")
+    data = np.empty(n, dtype=_vertex_dtype(cols is not None, nrm is not None))
+    for k, name in enumerate("xyz"):
+        data[name] = pts[:, k]
+    if nrm is not None:
+        for k, name in enumerate(("nx", "ny", "nz")):
+            data[name] = nrm[:, k]
+    if cols is not None:
+        for k, name in enumerate(("red", "green", "blue")):
+            data[name] = cols[:, k]
+    return data
+
+
+class PlyWriter:
+    """Write a binary little-endian PLY point cloud in chunks, atomically.
+
+    Memory holds one chunk at a time: the vertices go to a temporary file as
+    they come, and closing writes plyfile's header (which needs the final
+    count) and the vertices under the final name. On an exception inside the
+    ``with`` block, or without :meth:`close`, nothing is left at ``path``
+    (an existing file there stays as it was).
+
+    Args:
+        path: the destination ``.ply`` file.
+        rgb: every chunk has ``(N, 3)`` colours (uint8, or float in [0, 1]).
+        normals: every chunk has ``(N, 3)`` normals.
+
+    Example:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "cloud.ply"
+        >>> with PlyWriter(path, rgb=True) as ply:
+        ...     ply.write(np.zeros((2, 3), np.float32), np.full((2, 3), 255, np.uint8))
+        ...     ply.write(np.ones((1, 3), np.float32), np.zeros((1, 3), np.uint8))
+        >>> ply.count, read_ply(path)["xyz"].tolist()
+        (3, [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], *, rgb: bool = False, normals: bool = False
+    ) -> None:
+        self.path = Path(path)
+        self.rgb, self.normals = bool(rgb), bool(normals)
+        self.count = 0
+        self._dtype = _vertex_dtype(self.rgb, self.normals)
+        self._body_path = temporary_beside(self.path.with_suffix(".vertices"))
+        self._body = open(self._body_path, "wb")  # closed in close() or abort()
+        self._open = True
+
+    def write(
+        self,
+        xyz: npt.ArrayLike,
+        rgb: npt.ArrayLike | None = None,
+        normals: npt.ArrayLike | None = None,
+    ) -> None:
+        """Append ``(N, 3)`` positions with their colours and normals (as declared).
+
+        Raises:
+            InputError: on a wrong shape, a chunk without the declared colours
+                or normals (or with undeclared ones), or non-finite positions.
+        """
+        if not self._open:
+            raise InputError("PlyWriter", "an open writer", "a closed one")
+        for arg, value, declared in (("rgb", rgb, self.rgb), ("normals", normals, self.normals)):
+            if (value is not None) != declared:
+                want = "an (N, 3) array" if declared else "None (not declared at construction)"
+                raise InputError(arg, want, "None" if value is None else "an array")
+        data = _vertex_records(xyz, rgb, normals)
+        self._body.write(data.tobytes())
+        self.count += len(data)
+
+    def close(self) -> None:
+        """Write the file under its final name (header, then every vertex)."""
+        if not self._open:
+            return
+        self._open = False
+        self._body.close()
+        try:
+            ply = _plyfile()
+            doc = ply.PlyData(
+                [ply.PlyElement.describe(np.empty(self.count, self._dtype), "vertex")],
+                text=False,
+                byte_order="<",
+                comments=["written by gdmvs"],
+            )
+            with atomic_write(self.path) as tmp, open(tmp, "wb") as out:
+                out.write(doc.header.encode("ascii") + b"\n")
+                with open(self._body_path, "rb") as body:
+                    shutil.copyfileobj(body, out, 1 << 20)
+        finally:
+            self._body_path.unlink(missing_ok=True)
+
+    def abort(self) -> None:
+        """Drop everything written so far; ``path`` is left as it was."""
+        if self._open:
+            self._open = False
+            self._body.close()
+            self._body_path.unlink(missing_ok=True)
+
+    def __enter__(self) -> PlyWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: types.TracebackType | None,
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
 def write_ply(
@@ -59,7 +202,6 @@ def write_ply(
 
     Example:
         >>> import tempfile
-        >>> from pathlib import Path
         >>> path = Path(tempfile.mkdtemp()) / "cloud.ply"
         >>> xyz = np.array([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]], np.float32)
         >>> write_ply(path, xyz, rgb=np.array([[255, 0, 0], [0, 255, 0]], np.uint8))
@@ -67,34 +209,7 @@ def write_ply(
         >>> cloud["xyz"].tolist(), cloud["rgb"][0].tolist()
         ([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]], [255, 0, 0])
     """
-    pts = _points(xyz, "xyz", None)
-    if pts is None:
-        raise InputTypeError("xyz", "a real-valued (N, 3) array", xyz)
-    n = pts.shape[0]
-    if not np.isfinite(pts).all():
-        raise InputError("xyz", "finite positions", "NaN or Inf")
-    cols = _points(rgb, "rgb", n)
-    nrm = _points(normals, "normals", n)
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if nrm is not None:
-        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
-    if cols is not None:
-        if cols.dtype.kind == "f":
-            if (cols < 0.0).any() or (cols > 1.0).any():
-                raise InputError("rgb", "uint8, or float in [0, 1]", "floats outside [0, 1]")
-            cols = np.round(cols * 255.0)
-        elif (cols < 0).any() or (cols > 255).any():
-            raise InputError("rgb", "values in [0, 255]", f"[{cols.min()}, {cols.max()}]")
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    data = np.empty(n, dtype=fields)
-    for k, name in enumerate("xyz"):
-        data[name] = pts[:, k]
-    if nrm is not None:
-        for k, name in enumerate(("nx", "ny", "nz")):
-            data[name] = nrm[:, k]
-    if cols is not None:
-        for k, name in enumerate(("red", "green", "blue")):
-            data[name] = cols[:, k]
+    data = _vertex_records(xyz, rgb, normals)
     ply = _plyfile()
     doc = ply.PlyData(
         [ply.PlyElement.describe(data, "vertex")],
