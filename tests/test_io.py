@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import builtins
+import shutil
+import subprocess
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -33,6 +35,7 @@ from gdmvs.io import (
     select_views_colmap,
     select_views_geometric,
     write_cam,
+    write_colmap_model,
     write_colmap_text,
     write_mvsnet_scene,
     write_pair,
@@ -141,12 +144,15 @@ def _failing_pil_save(self: object, fp: object, *args: object, **kwargs: object)
     raise OSError("No space left on device")
 
 
-@pytest.mark.parametrize("writer", ["pfm", "ply", "cam", "pair", "image", "colmap"])
+@pytest.mark.parametrize(
+    "writer", ["pfm", "ply", "cam", "pair", "image", "colmap", "colmap-own-text"]
+)
 def test_writers_leave_no_partial_file(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, writer: str
 ) -> None:
     names = {"pfm": "d.pfm", "ply": "c.ply", "cam": "0_cam.txt", "pair": "pair.txt",
-             "image": "i.png", "colmap": "cameras.txt"}  # fmt: skip
+             "image": "i.png", "colmap": "cameras.txt",
+             "colmap-own-text": "cameras.txt"}  # fmt: skip
     dest = tmp_path / names[writer]
     dest.write_bytes(b"previous")
     if writer == "pfm":
@@ -162,7 +168,16 @@ def test_writers_leave_no_partial_file(
         monkeypatch.setattr(plyfile.PlyData, "write", failing_write)
     elif writer == "image":
         monkeypatch.setattr(PIL_Image.Image, "save", _failing_pil_save)
+    elif writer == "colmap" and colmap_module._pycolmap_with_rigs() is not None:
+
+        def failing_model_write(self, folder):
+            (Path(folder) / "cameras.txt").write_bytes(b"half a model")
+            raise OSError(28, "No space left on device")
+
+        monkeypatch.setattr(pycolmap.Reconstruction, "write_text", failing_model_write)
     else:
+        if writer == "colmap-own-text":
+            monkeypatch.setattr(colmap_module, "_pycolmap_with_rigs", lambda: None)
         monkeypatch.setattr(Path, "write_text", _failing_write_text)
     with pytest.raises(OSError, match="No space"):
         if writer == "pfm":
@@ -782,3 +797,64 @@ def test_ply_writer_leaves_nothing_on_failure(tmp_path: Path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["c.ply"]
     with pytest.raises(InputError, match="normals"), PlyWriter(path) as ply:
         ply.write(np.zeros((1, 3)), normals=np.zeros((1, 3)))  # not declared
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_write_colmap_model_through_pycolmap_reads_back(tmp_path: Path, binary: bool) -> None:
+    if colmap_module._pycolmap_with_rigs() is None:
+        pytest.skip("pycolmap without the rig/frame API (< 3.12)")
+    truth = _colmap_scene(tmp_path / "text")  # the hand-written text files of the same scene
+    with_hole = np.concatenate([truth["X"], [[0.0, 0.0, -50.0]], truth["X"][:3]])  # seen by none
+    folder = tmp_path / "model"
+    write_colmap_model(folder, truth["names"], truth["K"], truth["poses"], with_hole,
+                       image_size=(48, 64), binary=binary)  # fmt: skip
+    suffix = ".bin" if binary else ".txt"
+    assert {"cameras", "images", "points3D"} <= {p.stem for p in folder.glob(f"*{suffix}")}
+    model = read_colmap_model(folder)
+    np.testing.assert_allclose(model.K, truth["K"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(model.poses, truth["poses"], atol=1e-9, rtol=0)
+    assert model.names == truth["names"] and (model.sizes == [48, 64]).all()
+    # Point ids are 1 + the row, the unseen point is left out, the others keep their xyz.
+    n = len(truth["X"])
+    assert n + 1 not in model.point3d_ids and n + 2 in model.point3d_ids
+    np.testing.assert_allclose(model.xyz, with_hole[model.point3d_ids - 1], atol=1e-12)
+    text = read_colmap_model(tmp_path / "text")
+    for ours, theirs in zip(model.point_ids, text.point_ids, strict=True):
+        assert set(theirs) <= set(ours)
+    # Writing the other format over it leaves one model, not a mix.
+    write_colmap_model(folder, truth["names"], truth["K"], truth["poses"], binary=not binary)
+    assert not list(folder.glob(f"*{suffix}"))
+    assert len(read_colmap_model(folder).point3d_ids) == 0
+
+
+def test_write_colmap_model_without_pycolmap(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(colmap_module, "_pycolmap_with_rigs", lambda: None)
+    truth = _colmap_scene(tmp_path / "a")
+    with pytest.raises(ImportError, match="pycolmap"):
+        write_colmap_model(tmp_path / "b", truth["names"], truth["K"], truth["poses"], binary=True)
+    write_colmap_model(tmp_path / "b", truth["names"], truth["K"], truth["poses"], truth["X"],
+                       image_size=(48, 64))  # fmt: skip
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == [
+        "cameras.txt", "images.txt", "points3D.txt"
+    ]  # fmt: skip
+    monkeypatch.undo()
+    np.testing.assert_allclose(
+        read_colmap_model(tmp_path / "b").poses, truth["poses"], atol=1e-9, rtol=0
+    )
+
+
+@pytest.mark.skipif(shutil.which("colmap") is None, reason="the colmap program is not installed")
+def test_colmap_program_reads_the_binary_model(tmp_path: Path) -> None:
+    truth = _colmap_scene(tmp_path / "unused")
+    write_colmap_model(tmp_path / "bin", truth["names"], truth["K"], truth["poses"], truth["X"],
+                       image_size=(48, 64), binary=True)  # fmt: skip
+    (tmp_path / "txt").mkdir()
+    subprocess.run(
+        ["colmap", "model_converter", "--input_path", str(tmp_path / "bin"),
+         "--output_path", str(tmp_path / "txt"), "--output_type", "TXT"],
+        check=True, capture_output=True, timeout=120,
+    )  # fmt: skip
+    back = read_colmap_model(tmp_path / "txt")
+    np.testing.assert_allclose(back.poses, truth["poses"], atol=1e-9, rtol=0)
+    np.testing.assert_allclose(back.K, truth["K"], atol=1e-9, rtol=0)
+    assert len(back.point3d_ids) == len(truth["X"])

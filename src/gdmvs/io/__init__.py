@@ -42,6 +42,7 @@ from gdmvs.io.colmap import (  # noqa: E402
     find_colmap_model,
     read_colmap_model,
     select_views_colmap,
+    write_colmap_model,
     write_colmap_text,
 )
 from gdmvs.io.images import (  # noqa: E402
@@ -92,6 +93,7 @@ __all__ = [
     "select_views_colmap",
     "select_views_geometric",
     "write_cam",
+    "write_colmap_model",
     "write_colmap_text",
     "write_mvsnet_scene",
     "write_pair",

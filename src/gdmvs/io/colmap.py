@@ -13,6 +13,8 @@ for any other camera model, undistort the images first with
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +34,7 @@ __all__ = [
     "find_colmap_model",
     "read_colmap_model",
     "select_views_colmap",
+    "write_colmap_model",
     "write_colmap_text",
 ]
 
@@ -299,48 +302,28 @@ def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def write_colmap_text(
-    folder: str | os.PathLike[str],
+@dataclass(frozen=True)
+class _ModelLayout:
+    """A checked model: cameras in COLMAP's pixel convention, tracks and 2D points."""
+
+    names: list[str]
+    params: list[list[float]]  # fx, fy, cx, cy (COLMAP convention) per image
+    sizes: list[tuple[int, int]]  # (H, W) per image
+    poses: npt.NDArray[np.float64]  # (V, 4, 4)
+    xyz: npt.NDArray[np.float64]  # (P, 3)
+    points2d: list[list[tuple[float, float, int]]]  # per image: (u, v, 1-based point id)
+    tracks: list[list[tuple[int, int]]]  # per point: (1-based image id, 2D point index)
+
+
+def _model_layout(
     names: Sequence[str],
     K: npt.ArrayLike,
     poses: npt.ArrayLike,
-    points3d: npt.ArrayLike | None = None,
-    observations: Sequence[Sequence[int]] | None = None,
-    *,
-    image_size: tuple[int, int] | Sequence[tuple[int, int]] | None = None,
-    pixel_offset: float = COLMAP_PIXEL_OFFSET,
-) -> None:
-    """Write a COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``).
-
-    One ``PINHOLE`` camera per image; ``K`` is in gdmvs's convention and
-    written with COLMAP's ``+0.5`` principal point. The 2D observations are the
-    exact projections of the 3D points. Each file is written atomically.
-
-    Args:
-        folder: the model folder (created when missing).
-        names: ``V`` image names without whitespace.
-        K: ``(3, 3)`` or ``(V, 3, 3)`` intrinsics.
-        poses: ``(V, 4, 4)`` world-to-camera poses.
-        points3d: ``(P, 3)`` world points, or ``None`` for none.
-        observations: per point, the view indices that see it; ``None`` uses
-            every view where the point is in front and inside the image.
-        image_size: ``(H, W)`` shared or per view; by default
-            ``(round(2 cy + 1), round(2 cx + 1))`` of each ``K``.
-        pixel_offset: added to the principal point: COLMAP's sparse convention
-            by default; 0 for a dense workspace, whose depth maps COLMAP
-            back-projects at integer pixel coordinates.
-
-    Raises:
-        InputError: on inconsistent counts, bad names or shapes, or an
-            observation behind its camera.
-
-    Example:
-        >>> import tempfile
-        >>> root = Path(tempfile.mkdtemp())
-        >>> write_colmap_text(root, ["a.png"], np.eye(3), np.eye(4)[None])
-        >>> sorted(p.name for p in root.iterdir())
-        ['cameras.txt', 'images.txt', 'points3D.txt']
-    """
+    points3d: npt.ArrayLike | None,
+    observations: Sequence[Sequence[int]] | None,
+    image_size: tuple[int, int] | Sequence[tuple[int, int]] | None,
+    pixel_offset: float,
+) -> _ModelLayout:
     if isinstance(names, str):
         raise InputTypeError("names", "a sequence of image names", names)
     n = len(names)
@@ -403,36 +386,48 @@ def write_colmap_text(
             points2d[v].append((float(uv[v, p, 0]), float(uv[v, p, 1]), p + 1))
         track_items.append(items)
 
+    params = [
+        [
+            float(k[0, 0]),
+            float(k[1, 1]),
+            float(k[0, 2]) + pixel_offset,
+            float(k[1, 2]) + pixel_offset,
+        ]
+        for k in Ks
+    ]
+    return _ModelLayout(list(names), params, sizes, P, X, points2d, track_items)
+
+
+def _write_text_model(root: Path, m: _ModelLayout) -> None:
+    """COLMAP's text format by hand (when pycolmap is missing or too old)."""
     cam_lines = [
         "# Camera list with one line of data per camera:",
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
     ]
-    for i, (k, (h, w)) in enumerate(zip(Ks, sizes, strict=True)):
-        params = [k[0, 0], k[1, 1], k[0, 2] + pixel_offset, k[1, 2] + pixel_offset]
+    for i, (params, (h, w)) in enumerate(zip(m.params, m.sizes, strict=True)):
         cam_lines.append(f"{i + 1} PINHOLE {w} {h} " + " ".join(fmt_float(x) for x in params))
     img_lines = [
         "# Image list with two lines of data per image:",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
         "#   POINTS2D[] as (X, Y, POINT3D_ID)",
     ]
-    for i, name in enumerate(names):
-        q = _rotmat_to_qvec(P[i, :3, :3])
-        vals = " ".join(fmt_float(x) for x in [*q, *P[i, :3, 3]])
+    for i, name in enumerate(m.names):
+        q = _rotmat_to_qvec(m.poses[i, :3, :3])
+        vals = " ".join(fmt_float(x) for x in [*q, *m.poses[i, :3, 3]])
         img_lines.append(f"{i + 1} {vals} {i + 1} {name}")
         img_lines.append(
-            " ".join(f"{fmt_float(u)} {fmt_float(v)} {pid}" for u, v, pid in points2d[i])
+            " ".join(f"{fmt_float(u)} {fmt_float(v)} {pid}" for u, v, pid in m.points2d[i])
         )
     pt_lines = [
         "# 3D point list with one line of data per point:",
         "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
     ]
-    for p, items in enumerate(track_items):
+    for p, items in enumerate(m.tracks):
         if not items:  # COLMAP keeps no point without an observation
             continue
-        xyz = " ".join(fmt_float(x) for x in X[p])
+        xyz = " ".join(fmt_float(x) for x in m.xyz[p])
         track = " ".join(f"{im} {idx}" for im, idx in items)
         pt_lines.append(f"{p + 1} {xyz} 128 128 128 0.0 {track}".rstrip())
-    root = Path(folder)
     for fname, lines in (
         ("cameras.txt", cam_lines),
         ("images.txt", img_lines),
@@ -440,3 +435,151 @@ def write_colmap_text(
     ):
         with atomic_write(root / fname) as tmp:
             tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def write_colmap_model(
+    folder: str | os.PathLike[str],
+    names: Sequence[str],
+    K: npt.ArrayLike,
+    poses: npt.ArrayLike,
+    points3d: npt.ArrayLike | None = None,
+    observations: Sequence[Sequence[int]] | None = None,
+    *,
+    image_size: tuple[int, int] | Sequence[tuple[int, int]] | None = None,
+    pixel_offset: float = COLMAP_PIXEL_OFFSET,
+    binary: bool = False,
+) -> None:
+    """Write a COLMAP sparse model, text or binary, through pycolmap where installed.
+
+    One ``PINHOLE`` camera per image; ``K`` is in gdmvs's convention and
+    written with COLMAP's ``+0.5`` principal point. The 2D observations are the
+    exact projections of the 3D points. With pycolmap 3.12 or newer the model
+    is a ``pycolmap.Reconstruction`` (one trivial rig per camera, one frame
+    per image) written by pycolmap (``rigs``/``frames`` files included, which
+    COLMAP before 3.12 ignores); without it the text files are written by
+    gdmvs itself and ``binary=True`` raises ImportError. Each file is moved
+    into place atomically.
+
+    Args:
+        folder: the model folder (created when missing).
+        names: ``V`` image names without whitespace.
+        K: ``(3, 3)`` or ``(V, 3, 3)`` intrinsics.
+        poses: ``(V, 4, 4)`` world-to-camera poses.
+        points3d: ``(P, 3)`` world points, or ``None`` for none.
+        observations: per point, the view indices that see it; ``None`` uses
+            every view where the point is in front and inside the image.
+        image_size: ``(H, W)`` shared or per view; by default
+            ``(round(2 cy + 1), round(2 cx + 1))`` of each ``K``.
+        pixel_offset: added to the principal point: COLMAP's sparse convention
+            by default; 0 for a dense workspace, whose depth maps COLMAP
+            back-projects at integer pixel coordinates.
+        binary: write ``.bin`` files instead of ``.txt`` (needs pycolmap).
+
+    Raises:
+        InputError: on inconsistent counts, bad names or shapes, or an
+            observation behind its camera.
+        ImportError: ``binary=True`` without pycolmap 3.12 or newer.
+
+    Example:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> write_colmap_model(root, ["a.png"], np.eye(3), np.eye(4)[None], binary=True)
+        >>> [p.name for p in sorted(root.iterdir()) if p.stem != "rigs" and p.stem != "frames"]
+        ['cameras.bin', 'images.bin', 'points3D.bin']
+    """
+    m = _model_layout(names, K, poses, points3d, observations, image_size, pixel_offset)
+    root = Path(folder)
+    pycolmap = _pycolmap_with_rigs()
+    if pycolmap is None:
+        if binary:
+            raise ImportError(
+                "write_colmap_model(binary=True) needs pycolmap 3.12 or newer "
+                '(pip install "gdmvs[colmap]")'
+            )
+        _write_text_model(root, m)
+        _drop_other_format(root, ".txt")
+        return
+    _write_pycolmap_model(pycolmap, root, m, binary)
+
+
+def write_colmap_text(
+    folder: str | os.PathLike[str],
+    names: Sequence[str],
+    K: npt.ArrayLike,
+    poses: npt.ArrayLike,
+    points3d: npt.ArrayLike | None = None,
+    observations: Sequence[Sequence[int]] | None = None,
+    *,
+    image_size: tuple[int, int] | Sequence[tuple[int, int]] | None = None,
+    pixel_offset: float = COLMAP_PIXEL_OFFSET,
+) -> None:
+    """Write a COLMAP text model: :func:`write_colmap_model` with ``binary=False``.
+
+    Example:
+        >>> import tempfile
+        >>> root = Path(tempfile.mkdtemp())
+        >>> write_colmap_text(root, ["a.png"], np.eye(3), np.eye(4)[None])
+        >>> sorted(p.name for p in root.iterdir() if p.stem not in ("rigs", "frames"))
+        ['cameras.txt', 'images.txt', 'points3D.txt']
+    """
+    write_colmap_model(
+        folder,
+        names,
+        K,
+        poses,
+        points3d,
+        observations,
+        image_size=image_size,
+        pixel_offset=pixel_offset,
+    )
+
+
+def _pycolmap_with_rigs() -> Any:
+    """The pycolmap module if it has the rig/frame API (3.12+), else None."""
+    try:
+        import pycolmap
+    except ImportError:
+        return None
+    rigs = hasattr(pycolmap.Reconstruction, "add_camera_with_trivial_rig")
+    return pycolmap if rigs and hasattr(pycolmap.Reconstruction, "add_point3D_with_id") else None
+
+
+def _write_pycolmap_model(pycolmap: Any, root: Path, m: _ModelLayout, binary: bool) -> None:
+    rec = pycolmap.Reconstruction()
+    for i, (params, (h, w)) in enumerate(zip(m.params, m.sizes, strict=True)):
+        cam = pycolmap.Camera(model="PINHOLE", width=w, height=h, params=params, camera_id=i + 1)
+        rec.add_camera_with_trivial_rig(cam)
+    for i, name in enumerate(m.names):
+        pts = pycolmap.Point2DList(
+            [pycolmap.Point2D(np.array([u, v], np.float64)) for u, v, _ in m.points2d[i]]
+        )
+        image = pycolmap.Image(name=name, points2D=pts, camera_id=i + 1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(m.poses[i, :3, :4]))
+    grey = np.full(3, 128, np.uint8)
+    for p, items in enumerate(m.tracks):
+        if not items:  # COLMAP keeps no point without an observation
+            continue
+        track = pycolmap.Track()
+        for image_id, idx in items:
+            track.add_element(image_id, idx)
+        # Point ids are 1 + the row of points3d, as in the text writer; adding a
+        # point also points its images' 2D points at it.
+        point = pycolmap.Point3D(xyz=m.xyz[p], track=track, color=grey)
+        rec.add_point3D_with_id(p + 1, point)
+    # pycolmap writes into a folder: stage it beside the model, then move each file.
+    root.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".gdmvs-model-", dir=root))
+    try:
+        (rec.write_binary if binary else rec.write_text)(str(stage))
+        for f in sorted(stage.iterdir()):
+            os.replace(f, root / f.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    _drop_other_format(root, ".bin" if binary else ".txt")
+
+
+def _drop_other_format(root: Path, kept: str) -> None:
+    """Remove a previous model of the other format, which readers would prefer or mix."""
+    other = ".txt" if kept == ".bin" else ".bin"
+    for stem in ("cameras", "images", "points3D", "rigs", "frames"):
+        (root / f"{stem}{other}").unlink(missing_ok=True)
