@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 from typing import Literal, get_args
 
-import kornia
 import numpy as np
 import numpy.typing as npt
 import torch
@@ -239,15 +238,15 @@ def _as_uint8(image: npt.ArrayLike, arg: str) -> npt.NDArray[np.uint8]:
 
 
 def _kornia_resize(a: np.ndarray, size: tuple[int, int], resample: str) -> np.ndarray:
+    from kornia.geometry.transform import resize  # imported here: `import gdmvs` stays light
+
     modes = {"bilinear": "bilinear", "bicubic": "bicubic", "box": "area"}
     chans = a[..., None] if a.ndim == 2 else a
     x = torch.from_numpy(np.ascontiguousarray(chans, dtype=np.float32)).permute(2, 0, 1)[None]
     if modes[resample] == "area":
         y = F.interpolate(x, size=size, mode="area")
     else:
-        y = kornia.geometry.transform.resize(
-            x, size, interpolation=modes[resample], align_corners=False, antialias=True
-        )
+        y = resize(x, size, interpolation=modes[resample], align_corners=False, antialias=True)
     out = y[0].permute(1, 2, 0).numpy()
     out = out[..., 0] if a.ndim == 2 else out
     return _back_to_dtype(out, a.dtype)
