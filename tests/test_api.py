@@ -60,6 +60,35 @@ def test_iterations_on_request(net):
     assert estimate_depth(images[0], images[1:], K, poses, model=net).iterations == ()
 
 
+def test_bfloat16_runs_the_networks_in_half_precision(net, monkeypatch):
+    images, K, poses = scene()
+    ref = estimate_depth(images[0], images[1:], K, poses, model=net)
+    seen: list[torch.dtype] = []
+    conv = torch.nn.Conv2d.forward
+
+    def spy(self, x):
+        out = conv(self, x)
+        seen.append(out.dtype)
+        return out
+
+    monkeypatch.setattr(torch.nn.Conv2d, "forward", spy)
+    half = estimate_depth(
+        images[0], images[1:], K, poses, model=net, dtype=torch.bfloat16, return_iterations=True
+    )
+    assert seen and set(seen) == {torch.bfloat16}
+    assert half.depth.dtype == half.confidence.dtype == torch.float32
+    assert all(d.dtype == torch.float32 for d in half.iterations)
+    rel = (half.depth - ref.depth).abs() / ref.depth
+    assert float(rel.median()) < 0.01 and torch.isfinite(half.depth).all()
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.float64, "bfloat16"])
+def test_unsupported_dtype_is_a_clear_error(net, dtype):
+    images, K, poses = scene()
+    with pytest.raises(InputError, match=r"dtype: expected one of float32, bfloat16 on cpu"):
+        estimate_depth(images[0], images[1:], K, poses, model=net, dtype=dtype)
+
+
 @pytest.mark.parametrize("s", [1e-3, 1e3])
 def test_scaling_translations_scales_depth(net, s):
     images, K, poses = scene()

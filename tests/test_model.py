@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from _tiny import TINY
-from gdmvs.attention import full_attention, linear_attention
+from gdmvs.attention import AttentionLayer, full_attention, linear_attention
 from gdmvs.config import ModelConfig, preset
 from gdmvs.model import GDPoseMVS, scale_intrinsics
 from gdmvs.refine import convex_upsample, uncertainty
@@ -150,6 +150,34 @@ def test_linear_attention_matches_brute_force():
     soft = torch.softmax(torch.einsum("nlhd,nshd->nhls", q, k) / 2.0, dim=-1)
     assert torch.allclose(
         full_attention(q, k, v), torch.einsum("nhls,nshd->nlhd", soft, v), atol=1e-10
+    )
+
+
+@pytest.mark.parametrize("linear", [True, False])
+@pytest.mark.parametrize("chunk", [1, 7, 64, 10_000])
+def test_attention_in_chunks_equals_all_at_once(linear, chunk):
+    torch.manual_seed(0)
+    layer = AttentionLayer(16, 4, linear=linear).double()
+    x = torch.randn(3, 50, 16, dtype=torch.float64)
+    with torch.no_grad():
+        whole = layer(x)
+        parts = layer(x, chunk)
+    torch.testing.assert_close(parts, whole, rtol=1e-12, atol=1e-12)
+
+
+def test_inference_runs_per_sample_and_in_chunks_with_the_same_depth():
+    # Inference splits the encoders and the updates by image and source and the
+    # attention by tokens (model._per_sample, INFERENCE_CHUNK); training does not.
+    net = GDPoseMVS(preset("small").replace(init="search")).eval().double()
+    images, K, poses = rig(2, 4, 64, 80)
+    images, K, poses = images.double(), K.double(), poses.double()
+    with torch.no_grad():
+        inference = net(images, K, poses)
+    with torch.enable_grad():
+        whole = net(images, K, poses, return_all=False)
+    torch.testing.assert_close(inference.depth, whole.depth.detach(), rtol=1e-9, atol=0)
+    torch.testing.assert_close(
+        inference.confidence, whole.confidence.detach(), rtol=1e-9, atol=1e-12
     )
 
 

@@ -280,6 +280,13 @@ def test_other_settings_redo_the_views_and_overwrite_redoes_all(
         == V
     )
     assert len(calls) == n + V
+    # Another precision: redone, and recorded.
+    args = ["depth", str(mvsnet_scene), "--out", str(out), "--weights", str(other)]
+    args += ["--device", "cpu", "--iters", *map(str, ITERS), "--no-progress"]
+    assert main([*args, "--dtype", "bfloat16"]) == 0
+    assert len(calls) == n + 2 * V
+    record = json.loads((out / "meta" / "00000002.json").read_text())
+    assert record["settings"]["dtype"] == "bfloat16"
 
 
 def test_a_camera_that_does_not_fit_its_image_fails_that_view_only(

@@ -493,15 +493,20 @@ class DepthPredictor:
         *,
         iters: tuple[int, int] | None = None,
         return_iterations: bool = False,
+        dtype: torch.dtype = torch.float32,
     ) -> DepthResult:
         """Estimate the reference depth; see :func:`estimate_depth`."""
         images, Kt, Pt, batched = prepare_inputs(ref, srcs, K, poses)
         if iters is not None and (len(iters) != 2 or min(iters) < 0):
             raise InputError("iters", "(coarse, fine) iteration counts, each >= 0", str(iters))
+        _check_dtype(dtype, self.device)
         was_training = self.model.training
         self.model.eval()
         try:
-            with torch.inference_mode():
+            with (
+                torch.inference_mode(),
+                torch.autocast(self.device.type, dtype=dtype, enabled=dtype != torch.float32),
+            ):
                 out = self.model(
                     images.to(self.device),
                     Kt.to(self.device),
@@ -519,12 +524,20 @@ class DepthPredictor:
                 for d in out.coarse_depths
             ]
             its = tuple(ups + list(out.fine_depths))
-        depth, conf, scale, seen = out.depth, out.confidence, out.scale, out.seen
+        depth, conf, scale, seen = out.depth.float(), out.confidence.float(), out.scale, out.seen
+        its = tuple(d.float() for d in its)
         assert seen is not None
         if not batched:
             depth, conf, scale, seen = depth[0], conf[0], scale[0], seen[0]
             its = tuple(d[0] for d in its)
         return DepthResult(depth=depth, confidence=conf, iterations=its, scale=scale, seen=seen)
+
+
+def _check_dtype(dtype: object, device: torch.device) -> None:
+    allowed = [torch.float32, torch.bfloat16] + ([torch.float16] if device.type == "cuda" else [])
+    if dtype not in allowed:
+        names = ", ".join(str(d).removeprefix("torch.") for d in allowed)
+        raise InputError("dtype", f"one of {names} on {device.type}", str(dtype))
 
 
 def estimate_depth(
@@ -538,6 +551,7 @@ def estimate_depth(
     iters: tuple[int, int] | None = None,
     device: str | torch.device | None = None,
     return_iterations: bool = False,
+    dtype: torch.dtype = torch.float32,
 ) -> DepthResult:
     """Estimate the metric depth of a reference view from calibrated source views.
 
@@ -560,9 +574,14 @@ def estimate_depth(
         iters: ``(coarse, fine)`` iterations; default the model's (8, 2).
         device: where to run (``"cuda"`` if asked, else the model's device or CPU).
         return_iterations: also return every iteration's depth.
+        dtype: the networks' precision: ``torch.float32``, ``torch.bfloat16``
+            (CPU or CUDA) or ``torch.float16`` (CUDA only), by autocast. The
+            geometry, the sampling positions, the cost sampling and the
+            fusion of the sources stay float32, and so do the results
+            (docs/performance.md has the accuracy and speed of each).
 
     Returns:
-        :class:`DepthResult`, on ``device``; inputs are never modified.
+        :class:`DepthResult` (float32), on ``device``; inputs are never modified.
 
     Raises:
         InputError: bad shapes, values or cameras (the message names the
@@ -583,4 +602,6 @@ def estimate_depth(
     For repeated calls, load the model once with :class:`DepthPredictor`.
     """
     predictor = DepthPredictor(weights=weights, model=model, device=device)
-    return predictor(ref, srcs, K, poses, iters=iters, return_iterations=return_iterations)
+    return predictor(
+        ref, srcs, K, poses, iters=iters, return_iterations=return_iterations, dtype=dtype
+    )

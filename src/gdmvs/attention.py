@@ -14,12 +14,17 @@ from einops import rearrange
 from torch import Tensor, nn
 
 __all__ = [
+    "INFERENCE_CHUNK",
     "AttentionLayer",
     "MultiViewDisparityAttention",
     "full_attention",
     "linear_attention",
     "positional_encoding_2d",
 ]
+
+
+INFERENCE_CHUNK = 16384
+"""Tokens per token-wise step of the attention at inference (see AttentionLayer.forward)."""
 
 
 def linear_attention(q: Tensor, k: Tensor, v: Tensor, eps: float = 1e-6) -> Tensor:
@@ -47,8 +52,7 @@ def linear_attention(q: Tensor, k: Tensor, v: Tensor, eps: float = 1e-6) -> Tens
     # Dividing V by S before the sums and multiplying back after keeps half-precision
     # accumulators from overflowing on long sequences.
     kv = torch.einsum("nshd,nshv->nhdv", k, v / length)
-    z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, k.sum(dim=1)) + eps)
-    return torch.einsum("nlhd,nhdv,nlh->nlhv", q, kv, z) * length
+    return _linear_attention_from_sums(q, kv, k.sum(dim=1), length, eps)
 
 
 def full_attention(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
@@ -90,13 +94,68 @@ class AttentionLayer(nn.Module):
             nn.Linear(2 * dim, 2 * dim, bias=False), nn.ReLU(), nn.Linear(2 * dim, dim, bias=False)
         )
 
-    def forward(self, x: Tensor) -> Tensor:
-        """Self-attention over the sequence: ``(N, L, dim) -> (N, L, dim)``."""
-        q, k, v = rearrange(self.qkv(x), "n l (three h d) -> three n l h d", three=3, h=self.heads)
-        msg = linear_attention(q, k, v) if self.linear else full_attention(q, k, v)
+    def forward(self, x: Tensor, chunk: int | None = None) -> Tensor:
+        """Self-attention over the sequence: ``(N, L, dim) -> (N, L, dim)``.
+
+        Args:
+            x: ``(N, L, dim)`` tokens.
+            chunk: at most this many tokens (``N x`` a slice of ``L``) pass each
+                token-wise step at a time, so the temporaries of the
+                projections and the MLP stay small; ``None`` does all at once
+                (training). Linear attention first sums ``phi(K)^T V`` over
+                every chunk, then answers the queries chunk by chunk; the
+                result equals the unchunked one up to float rounding.
+        """
+        N, L, dim = x.shape
+        step = L if chunk is None else max(1, chunk // max(N, 1))
+        if step >= L:
+            q, k, v = rearrange(
+                self.qkv(x), "n l (three h d) -> three n l h d", three=3, h=self.heads
+            )
+            msg = linear_attention(q, k, v) if self.linear else full_attention(q, k, v)
+            return self._tail(x, msg)
+        if not self.linear:  # softmax attention is per row of N: chunk over N instead
+            rows = max(1, chunk // L) if chunk is not None else N
+            out = torch.empty_like(x)
+            for a in range(0, N, rows):
+                out[a : a + rows] = self.forward(x[a : a + rows])
+            return out
+        w_q, w_kv = self.qkv.weight[:dim], self.qkv.weight[dim:]
+        kv = x.new_zeros(N, self.heads, dim // self.heads, dim // self.heads)
+        k_sum = x.new_zeros(N, self.heads, dim // self.heads)
+        for a in range(0, L, step):
+            k, v = rearrange(
+                F.linear(x[:, a : a + step], w_kv),
+                "n l (two h d) -> two n l h d",
+                two=2,
+                h=self.heads,
+            )
+            k = F.elu(k) + 1
+            kv += torch.einsum("nshd,nshv->nhdv", k, v / L)
+            k_sum += k.sum(dim=1)
+        out = torch.empty_like(x)
+        for a in range(0, L, step):
+            xc = x[:, a : a + step]
+            q = F.elu(rearrange(F.linear(xc, w_q), "n l (h d) -> n l h d", h=self.heads)) + 1
+            out[:, a : a + step] = self._tail(xc, _linear_attention_from_sums(q, kv, k_sum, L))
+        return out
+
+    def _tail(self, x: Tensor, msg: Tensor) -> Tensor:
+        """Merge the heads, norm, MLP on ``[x, message]``, residual (token-wise)."""
         msg = self.norm1(self.merge(rearrange(msg, "n l h d -> n l (h d)")))
         out: Tensor = x + self.norm2(self.mlp(torch.cat([x, msg], dim=-1)))
         return out
+
+
+def _linear_attention_from_sums(
+    q: Tensor, kv: Tensor, k_sum: Tensor, length: int, eps: float = 1e-6
+) -> Tensor:
+    """:func:`linear_attention` from ``phi(q)`` and the key sums.
+
+    ``kv = sum_s phi(k_s) v_s^T / S`` and ``k_sum = sum_s phi(k_s)``.
+    """
+    z = 1.0 / (torch.einsum("nlhd,nhd->nlh", q, k_sum) + eps)
+    return torch.einsum("nlhd,nhdv,nlh->nlhv", q, kv, z) * length
 
 
 def positional_encoding_2d(
@@ -165,13 +224,17 @@ class MultiViewDisparityAttention(nn.Module):
         self.cross_attn = AttentionLayer(attn_dim, heads, linear=False)
         self.proj_out = nn.Linear(attn_dim, feat_dim)
 
-    def forward(self, feat: Tensor, size: tuple[int, int], pose: Tensor | None) -> Tensor:
+    def forward(
+        self, feat: Tensor, size: tuple[int, int], pose: Tensor | None, chunk: int | None = None
+    ) -> Tensor:
         """Attend.
 
         Args:
             feat: ``(B, S, N, C)`` disparity features, ``N = h w``.
             size: ``(h, w)``.
             pose: ``(B, S, N, 12)`` raw pose features, or ``None`` without pose embedding.
+            chunk: tokens per token-wise step of the attention layers
+                (:meth:`AttentionLayer.forward`); ``None``: all at once.
 
         Returns:
             ``(B, S, N, C)`` updated features.
@@ -186,8 +249,8 @@ class MultiViewDisparityAttention(nn.Module):
                 )
             parts.append(self.pose_proj(pose.to(feat.dtype)))
         x = self.proj_in(torch.cat(parts, dim=-1))
-        x = self.self_attn(x.reshape(B * S, N, -1)).reshape(B, S, N, -1)
+        x = self.self_attn(x.reshape(B * S, N, -1), chunk).reshape(B, S, N, -1)
         x = rearrange(x, "b s n c -> (b n) s c")
-        x = rearrange(self.cross_attn(x), "(b n) s c -> b s n c", b=B)
+        x = rearrange(self.cross_attn(x, chunk), "(b n) s c -> b s n c", b=B)
         out: Tensor = feat + self.proj_out(x)
         return out

@@ -119,7 +119,12 @@ def _parse_shard(text: str) -> tuple[int, int]:
     return i, n
 
 
+_DTYPES = ("float32", "bfloat16", "float16")
+
+
 def _cmd_depth(args: argparse.Namespace) -> int:
+    import torch
+
     from gdmvs.scene_depth import SceneDepthError, estimate_scene_depths, write_colmap_workspace
 
     try:
@@ -135,6 +140,7 @@ def _cmd_depth(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             iters=None if args.iters is None else (args.iters[0], args.iters[1]),
             overwrite=args.overwrite,
+            dtype=getattr(torch, args.dtype),
         )
         if args.colmap_workspace:
             write_colmap_workspace(
@@ -231,6 +237,12 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     )
     s.add_argument("--iters", type=int, nargs=2, metavar=("COARSE", "FINE"))
     s.add_argument("--overwrite", action="store_true", help="redo every view, whatever exists")
+    s.add_argument(
+        "--dtype",
+        choices=_DTYPES,
+        default="float32",
+        help="the networks' precision (float16: CUDA only; docs/performance.md)",
+    )
     s.add_argument(
         "--colmap-workspace",
         metavar="DIR",

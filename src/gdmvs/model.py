@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gdmvs import geometry as G
-from gdmvs.attention import MultiViewDisparityAttention
+from gdmvs.attention import INFERENCE_CHUNK, MultiViewDisparityAttention
 from gdmvs.config import ModelConfig, StageConfig
 from gdmvs.encoders import Encoder
 from gdmvs.geometry import scale_intrinsics
@@ -237,6 +239,28 @@ def search_initial_depth(
     return fused, logits, d_samples
 
 
+def _per_sample(fn: Callable[..., tuple[Tensor | None, ...]], *args: Tensor | None) -> Any:
+    """``fn(*args)``, one sample of the batch dimension at a time when not training.
+
+    For networks whose samples are independent (convolutions, per-image
+    norms): the same outputs, concatenated, with the temporaries of one
+    sample instead of all at once. ``None`` arguments and outputs pass through.
+    """
+    first = next(a for a in args if a is not None)
+    if torch.is_grad_enabled() or first.shape[0] == 1:
+        return fn(*args)
+    parts = [
+        fn(*(a[i : i + 1] if a is not None else None for a in args)) for i in range(first.shape[0])
+    ]
+    outputs: list[Tensor | None] = []
+    for j in range(len(parts[0])):
+        pieces = [p[j] for p in parts]
+        outputs.append(
+            None if pieces[0] is None else torch.cat([x for x in pieces if x is not None])
+        )
+    return tuple(outputs)
+
+
 class _StageNet(nn.Module):
     def __init__(self, stage: StageConfig, cfg: ModelConfig, last: bool) -> None:
         super().__init__()
@@ -331,8 +355,10 @@ class GDPoseMVS(nn.Module):
         x = images.reshape(B * V, 3, H, W)
         if (Hp, Wp) != (H, W):
             x = F.pad(x, (0, Wp - W, 0, Hp - H), mode="replicate")
-        f16, f4 = self.fnet(x)
-        c16, c4 = self.cnet(x.reshape(B, V, 3, Hp, Wp)[:, 0])
+        # Inference encodes one image at a time (the norms are per image): the
+        # same features with a fifth of the peak memory for five views.
+        f16, f4 = _per_sample(self.fnet, x)
+        c16, c4 = _per_sample(self.cnet, x.reshape(B, V, 3, Hp, Wp)[:, 0])
 
         with _fp32(images):
             st_c = self._geometry(K, src_T_ref, 16, Hp // 16, Wp // 16)
@@ -452,7 +478,10 @@ class GDPoseMVS(nn.Module):
             flow_in = torch.cat(
                 [(flow / self.config.flow_scale).reshape(B * S, 1, h, w).to(dtype), validf], dim=1
             )
-            disp, disp_hidden = net.encoder(
+            # Sources are independent in the encoder and the update: at inference
+            # they run one at a time (_per_sample), which bounds the temporaries.
+            disp, disp_hidden = _per_sample(
+                net.encoder,
                 corr.reshape(B * S, -1, h, w).to(dtype),
                 unc.reshape(B * S, -1, h, w).to(dtype) if unc is not None else None,
                 flow_in,
@@ -460,9 +489,11 @@ class GDPoseMVS(nn.Module):
             )
             if net.mda is not None:
                 tokens = disp.reshape(B, S, -1, N).transpose(-1, -2)
-                tokens = net.mda(tokens, (h, w), pose)
+                # Inference runs the attention's token-wise steps in chunks (less memory).
+                chunk = None if torch.is_grad_enabled() else INFERENCE_CHUNK
+                tokens = net.mda(tokens, (h, w), pose, chunk)
                 disp = tokens.transpose(-1, -2).reshape(B * S, -1, h, w)
-            hidden, delta, logit = net.update(hidden, disp, context, flow_in)
+            hidden, delta, logit = _per_sample(net.update, hidden, disp, context, flow_in)
             # Fuse the sources (float32), then upsample.
             with _fp32(feats):
                 lam_new = torch.minimum(

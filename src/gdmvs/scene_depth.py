@@ -290,6 +290,7 @@ def _predict_view(
     ref: int,
     max_size: int | None,
     iters: tuple[int, int] | None,
+    dtype: torch.dtype = torch.float32,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
     """Depth, confidence and "seen" ``(H, W)`` of one reference view at its image's resolution."""
     ref_image = load_image(scene.image_paths[ref])
@@ -320,7 +321,9 @@ def _predict_view(
         raise SceneFormatError(scene.image_paths[ref], "no usable source view")
     del ref_image
     try:
-        res = predictor(images[0], images[1:], np.stack(Ks), scene.poses[views], iters=iters)
+        res = predictor(
+            images[0], images[1:], np.stack(Ks), scene.poses[views], iters=iters, dtype=dtype
+        )
     except InputError as exc:
         # Cameras or images of this view break the conventions: name the view.
         raise SceneFormatError(scene.image_paths[ref], f"cannot estimate its depth: {exc}") from exc
@@ -388,6 +391,7 @@ def estimate_scene_depths(
     progress: bool = True,
     iters: tuple[int, int] | None = None,
     overwrite: bool = False,
+    dtype: torch.dtype = torch.float32,
 ) -> list[str]:
     """Estimate the depth of every view of a scene folder and write it to ``out_dir``.
 
@@ -426,6 +430,7 @@ def estimate_scene_depths(
         progress: show a tqdm bar over this worker's views.
         iters: ``(coarse, fine)`` iterations; default the model's.
         overwrite: redo every view, whatever exists.
+        dtype: the networks' precision (see :func:`gdmvs.estimate_depth`).
 
     Returns:
         The image names of the views written by this call (skipped views not
@@ -504,6 +509,7 @@ def estimate_scene_depths(
         "max_size": max_size,
         "iters": list(iters) if iters is not None else None,
         "num_src": num_src,
+        "dtype": str(dtype).removeprefix("torch."),
     }
     todo = []
     for v in runnable:
@@ -522,7 +528,7 @@ def estimate_scene_depths(
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
         try:
-            depth, conf, seen = _predict_view(pred, scene, v, max_size, iters)
+            depth, conf, seen = _predict_view(pred, scene, v, max_size, iters, dtype)
         except (SceneFormatError, InputError, OSError) as exc:
             failed.append((scene.names[v], str(exc)))
             continue
