@@ -3,9 +3,12 @@
     python benchmarks/bench_forward.py                       # base preset, 3 sizes, 5 views
     python benchmarks/bench_forward.py --preset small --repeats 5
     python benchmarks/bench_forward.py --preset small --init search   # the bundled weights' model
+    python benchmarks/bench_forward.py --preset small --init search --dtype bfloat16
 
 Each configuration runs in a fresh subprocess so that its peak RSS is its own.
-Random weights, float32, eval mode, iterations (8, 2). Also measured in the
+Random weights, eval mode under ``torch.inference_mode()`` (as the API runs
+it), iterations (8, 2), float32 or ``--dtype bfloat16`` (autocast, as
+``estimate_depth(dtype=...)``). Also measured in the
 same run: the machine's fp32 matmul GFLOP/s (2048^3 torch.mm), the ratio of
 time at 512x640 to 256x320, and the ratio of time with 9 views to 5.
 """
@@ -46,7 +49,13 @@ def scene(views: int, H: int, W: int):
 
 
 def run_one(
-    preset_name: str, views: int, H: int, W: int, repeats: int, init: str = "midpoint"
+    preset_name: str,
+    views: int,
+    H: int,
+    W: int,
+    repeats: int,
+    init: str = "midpoint",
+    dtype: str = "float32",
 ) -> dict[str, object]:
     from torch.utils.flop_counter import FlopCounterMode
 
@@ -57,7 +66,8 @@ def run_one(
     net = GDPoseMVS(preset(preset_name).replace(init=init)).eval()
     images, K, poses = scene(views, H, W)
     times = []
-    with torch.inference_mode():
+    half = getattr(torch, dtype)
+    with torch.inference_mode(), torch.autocast("cpu", half, enabled=dtype != "float32"):
         net(images, K, poses)  # warm-up
         for _ in range(repeats):
             t = time.perf_counter()
@@ -97,11 +107,12 @@ def main() -> None:
     )
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--init", default="midpoint", choices=["midpoint", "search"])
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one config, print its JSON
     args = p.parse_args()
     if args.one:
         views, H, W = (int(x) for x in args.one.split(","))
-        print(json.dumps(run_one(args.preset, views, H, W, args.repeats, args.init)))
+        print(json.dumps(run_one(args.preset, views, H, W, args.repeats, args.init, args.dtype)))
         return
 
     def child(views: int, size: str) -> dict[str, object]:
@@ -115,6 +126,8 @@ def main() -> None:
             str(args.repeats),
             "--init",
             args.init,
+            "--dtype",
+            args.dtype,
             "--one",
             f"{views},{H},{W}",
         ]
@@ -131,6 +144,7 @@ def main() -> None:
         "benchmark": "forward",
         "preset": args.preset,
         "init": args.init,
+        "dtype": args.dtype,
         "iters": [8, 2],
         "threads": torch.get_num_threads(),
         "machine": platform.processor() or platform.machine(),

@@ -15,6 +15,7 @@ import torch
 
 from _tiny import TINY
 from gdmvs import geometry as G
+from gdmvs import sampling
 from gdmvs.encoders import Encoder
 from gdmvs.model import GDPoseMVS, InitSearch, ModelOutput, search_initial_depth
 from gdmvs.sampling import EpipolarCost, stride_upsample
@@ -259,3 +260,35 @@ def test_search_finds_the_plane_with_known_features():
         flat = search_loss(torch.zeros_like(logits), d_samples, init_s.valid, gt)
         assert float(good) < 0.7 < math.log(logits.shape[-1]) - 0.1 < float(flat)
     assert isinstance(InitSearch, type)
+
+
+@pytest.mark.parametrize("chunk_bytes", [1, 4 * 2 * 3 * 7 * 5 * 10, 1 << 30])
+def test_correlation_in_chunks_equals_all_at_once_and_brute_force(monkeypatch, chunk_bytes):
+    # Inference correlates the pixels in chunks (sampling.CHUNK_BYTES): the same
+    # numbers as the single step autograd takes, and as a per-sample loop in float64.
+    g = torch.Generator().manual_seed(0)
+    B, S, C, h, w, M = 1, 2, 3, 6, 9, 7
+    ref = torch.randn(B, C, h * w, generator=g)
+    src = torch.randn(B * S, C, h, w, generator=g)
+    pix = torch.rand(B, S, h * w, M, 2, generator=g) * torch.tensor([w + 1.0, h + 1.0]) - 1
+    with torch.enable_grad():
+        whole = sampling.correlate_along(ref, src, pix, 1)
+    monkeypatch.setattr(sampling, "CHUNK_BYTES", chunk_bytes)
+    with torch.no_grad():
+        parts = sampling.correlate_along(ref, src, pix, 1)
+    torch.testing.assert_close(parts, whole, rtol=1e-6, atol=1e-6)
+    # Brute force: bilinear interpolation by hand, zeros outside the map.
+    x, y = pix[..., 0].double(), pix[..., 1].double()
+    x0, y0 = x.floor(), y.floor()
+    val = torch.zeros(B, S, h * w, M, C, dtype=torch.float64)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            xi, yi = x0 + dx, y0 + dy
+            wgt = (1 - (x - xi).abs()) * (1 - (y - yi).abs())
+            inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+            idx = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long()
+            for s in range(S):
+                flat = src[s].double().reshape(C, -1).T  # (h w, C)
+                val[0, s] += (wgt[0, s] * inside[0, s])[..., None] * flat[idx[0, s]]
+    brute = (val * ref.double()[0].T[None, None, :, None, :]).sum(-1) / C
+    torch.testing.assert_close(parts.double(), brute, rtol=1e-5, atol=1e-5)

@@ -6,7 +6,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["EpipolarCost", "epipolar_search", "feature_pyramid", "stride_upsample"]
+__all__ = [
+    "CHUNK_BYTES",
+    "EpipolarCost",
+    "correlate_along",
+    "epipolar_search",
+    "feature_pyramid",
+    "stride_upsample",
+]
 
 
 def feature_pyramid(features: Tensor, levels: int) -> list[Tensor]:
@@ -54,6 +61,45 @@ def _sample_at(feats: Tensor, pix: Tensor, stride: int) -> Tensor:
     )
 
 
+CHUNK_BYTES = 1 << 24
+"""At inference, the most bytes of sampled features one step of :func:`correlate_along` holds."""
+
+
+def correlate_along(ref: Tensor, src: Tensor, pix: Tensor, stride: int) -> Tensor:
+    """Dot products of reference features with source features sampled at positions.
+
+    ``out[b, s, n, m] = sum_c ref[b, c, n] src_s(pix[b, s, n, m])[c] / C``,
+    with bilinear samples in float32 (:func:`_sample_at`). Without autograd
+    (inference) the pixels go in chunks, so the ``(B S, C, n, M)`` samples
+    stay within :data:`CHUNK_BYTES`; with it, all at once.
+
+    Args:
+        ref: ``(B, C, N)`` reference features.
+        src: ``(B S, C, h_l, w_l)`` source feature maps.
+        pix: ``(B, S, N, M, 2)`` positions in stage pixels.
+        stride: the maps' stride relative to the stage.
+
+    Returns:
+        ``(B, S, N, M)`` float32.
+    """
+    B, S, N, M, _ = pix.shape
+    C = src.shape[1]
+    ref_f = ref.float().reshape(B, 1, C, N, 1)
+    step = N if torch.is_grad_enabled() else max(1, CHUNK_BYTES // (4 * B * S * C * M))
+    if step >= N:
+        sampled = _sample_at(src, pix.reshape(B * S, N, M, 2), stride).reshape(B, S, C, N, M)
+        # A broadcast product and sum: as an einsum this is a bmm over N tiny
+        # matrices, which is 30x slower on CPU (measured at 64x80 features).
+        return (sampled * ref_f).sum(2) / C
+    out = pix.new_empty(B, S, N, M, dtype=torch.float32)
+    for a in range(0, N, step):
+        n = min(step, N - a)
+        sampled = _sample_at(src, pix[:, :, a : a + n].reshape(B * S, n, M, 2), stride)
+        sampled = sampled.reshape(B, S, C, n, M).mul_(ref_f[:, :, :, a : a + n])
+        out[:, :, a : a + n] = sampled.sum(2).div_(C)
+    return out
+
+
 class EpipolarCost:
     """Correlation of reference features with source features sampled along epipolar lines.
 
@@ -85,7 +131,7 @@ class EpipolarCost:
         B, S, C, h, w = src.shape
         self.shape = (B, S, C, h, w)
         self.levels, self.radius = levels, radius
-        self.ref = ref.reshape(B, 1, C, h * w, 1)
+        self.ref = ref.reshape(B, C, h * w)
         self.pyramid = feature_pyramid(src.reshape(B * S, C, h, w), levels)
         self.offsets = torch.arange(-radius, radius + 1, dtype=torch.float32, device=src.device)
 
@@ -100,18 +146,12 @@ class EpipolarCost:
         Returns:
             ``(B, S, L * M, N)`` float32 costs, level-major.
         """
-        B, S, C, h, w = self.shape
-        N = h * w
         out = []
         for level, feats in enumerate(self.pyramid):
             steps = self.offsets.to(origin.dtype) * (2**level)
             pos = lam.unsqueeze(-1) + steps  # (B, S, N, M)
             pix = origin.unsqueeze(-2) + pos.unsqueeze(-1) * direction.unsqueeze(-2)
-            sampled = _sample_at(feats, pix.reshape(B * S, N, -1, 2), 2**level)
-            sampled = sampled.reshape(B, S, C, N, -1)
-            # A broadcast product and sum: as an einsum this is a bmm over N tiny
-            # matrices, which is 30x slower on CPU (measured at 64x80 features).
-            out.append((sampled * self.ref.float()).sum(2) / C)
+            out.append(correlate_along(self.ref, feats, pix, 2**level))
         return torch.cat(out, dim=-1).transpose(-1, -2)
 
 
@@ -192,8 +232,5 @@ def epipolar_search(
     t = torch.linspace(0.0, 1.0, samples, dtype=torch.float32, device=src.device)
     lam = lam_lo.float().unsqueeze(-1) + (lam_hi - lam_lo).float().unsqueeze(-1) * t  # (B,S,N,M)
     pix = origin.float().unsqueeze(-2) + lam.unsqueeze(-1) * direction.float().unsqueeze(-2)
-    sampled = _sample_at(src.reshape(B * S, C, h, w), pix.reshape(B * S, N, samples, 2), 1).reshape(
-        B, S, C, N, samples
-    )
-    corr = (sampled * ref.float().reshape(B, 1, C, N, 1)).sum(2) / C
+    corr = correlate_along(ref.reshape(B, C, N), src.reshape(B * S, C, h, w), pix, 1)
     return corr, lam
