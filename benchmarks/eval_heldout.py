@@ -3,6 +3,7 @@
     python benchmarks/eval_heldout.py                                   # bundled weights
     python benchmarks/eval_heldout.py runs/a/final.safetensors untrained:small
     python benchmarks/eval_heldout.py --size 256 320 --size 512 640 --size 768 1024
+    python benchmarks/eval_heldout.py --dtype bfloat16    # the networks in bf16 (autocast)
 
 Each argument is a weights file or ``untrained:PRESET`` (random init, seed 0).
 The set: ``heldout_scenes(50, 256, 320, 5)`` (seeds from 1,000,000, never used
@@ -40,6 +41,7 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=50)
     p.add_argument("--size", type=int, nargs=2, action="append", help="H W (repeatable)")
     p.add_argument("--views", type=int, default=5)
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     args = p.parse_args()
     specs = args.models or [str(bundled_weights_path())]
     sizes = args.size or [[256, 320]]
@@ -48,13 +50,16 @@ def main() -> None:
         "scenes": args.scenes,
         "size": sizes[0] if len(sizes) == 1 else sizes,
         "views": args.views,
+        "dtype": args.dtype,
     }
     if len(sizes) == 1:
-        out["models"] = score(specs, heldout_scenes(args.scenes, *sizes[0], args.views))
+        out["models"] = score(specs, heldout_scenes(args.scenes, *sizes[0], args.views), args.dtype)
     else:
         per_size = {}
         for h, w in sizes:
-            per_size[f"{h}x{w}"] = score(specs, heldout_scenes(args.scenes, h, w, args.views))
+            per_size[f"{h}x{w}"] = score(
+                specs, heldout_scenes(args.scenes, h, w, args.views), args.dtype
+            )
         first = next(iter(per_size.values()))
         for rows in per_size.values():
             for spec, row in rows.items():
@@ -63,16 +68,17 @@ def main() -> None:
     print(json.dumps(out))
 
 
-def score(specs: list[str], scenes: list) -> dict[str, dict[str, float]]:
+def score(specs: list[str], scenes: list, dtype: str = "float32") -> dict[str, dict[str, float]]:
     rows = {}
     for spec in specs:
         net = model_for(spec)
         abs_rel = d105 = d125 = 0.0
         n = 0
         t0 = time.perf_counter()
-        with torch.inference_mode():
+        half = dtype != "float32"
+        with torch.inference_mode(), torch.autocast("cpu", getattr(torch, dtype), enabled=half):
             for s in scenes:
-                depth = net(s.images[None], s.K[None], s.poses[None]).depth[0]
+                depth = net(s.images[None], s.K[None], s.poses[None]).depth[0].float()
                 ratio = depth / s.depths[0]
                 worst = torch.maximum(ratio, 1 / ratio)
                 abs_rel += float((ratio - 1).abs().sum())

@@ -2,6 +2,7 @@
 
     python benchmarks/eval_real.py                                 # bundled weights
     python benchmarks/eval_real.py runs/a/checkpoint.safetensors --figure docs/figures/real.png
+    python benchmarks/eval_real.py --dtype bfloat16               # the networks in bf16
 
 The pair is Middlebury 2014 "Motorcycle" as scikit-image ships it
 (``skimage.data.stereo_motorcycle()``: left, right and the left view's
@@ -91,7 +92,13 @@ def scores(depth: np.ndarray, pair: RealPair) -> dict[str, float]:
     }
 
 
-def run_gdmvs(spec: str, pair: RealPair, width: int, iters: tuple[int, int] | None) -> np.ndarray:
+def run_gdmvs(
+    spec: str,
+    pair: RealPair,
+    width: int,
+    iters: tuple[int, int] | None,
+    dtype: torch.dtype = torch.float32,
+) -> np.ndarray:
     from gdmvs import DepthPredictor
     from gdmvs.config import preset
     from gdmvs.io.images import resize_with_intrinsics
@@ -106,7 +113,7 @@ def run_gdmvs(spec: str, pair: RealPair, width: int, iters: tuple[int, int] | No
         pred = DepthPredictor(model=GDPoseMVS(preset(spec.split(":", 1)[1])))
     else:
         pred = DepthPredictor(weights=spec)
-    res = pred(left, [right], np.stack([K_l, K_r]), poses(), iters=iters)
+    res = pred(left, [right], np.stack([K_l, K_r]), poses(), iters=iters, dtype=dtype)
     return _resize_inverse(res.depth.double().numpy(), (H, W))
 
 
@@ -183,16 +190,21 @@ def main() -> None:
     p.add_argument("--iters", type=int, nargs=2, default=None, help="coarse and fine iterations")
     p.add_argument("--no-sgbm", action="store_true", help="skip the OpenCV baseline")
     p.add_argument("--figure", help="write image, ground truth, predictions and errors here")
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     args = p.parse_args()
     specs = args.models or [str(bundled_weights_path())]
     pair = load_pair()
     iters = tuple(args.iters) if args.iters else None
-    out: dict[str, object] = {"benchmark": "real_motorcycle", "width": args.width}
+    out: dict[str, object] = {
+        "benchmark": "real_motorcycle",
+        "width": args.width,
+        "dtype": args.dtype,
+    }
     rows: dict[str, object] = {}
     preds: dict[str, np.ndarray] = {}
     for spec in specs:
         t0 = time.perf_counter()
-        d = run_gdmvs(spec, pair, args.width, iters)  # type: ignore[arg-type]
+        d = run_gdmvs(spec, pair, args.width, iters, getattr(torch, args.dtype))  # type: ignore[arg-type]
         rows[spec] = {**scores(d, pair), "seconds": round(time.perf_counter() - t0, 2)}
         preds["gdmvs" if len(specs) == 1 else "/".join(spec.split("/")[-2:])] = d
     if not args.no_sgbm:
