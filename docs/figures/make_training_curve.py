@@ -1,6 +1,7 @@
 """Draw docs/figures/training_curve.png from a run's log.csv and its real-pair scores.
 
     python docs/figures/make_training_curve.py runs/real1 docs/figures/training_curve.png
+    python docs/figures/make_training_curve.py runs/real3 docs/figures/training_curve_256.png
 
 ``RUN/log.csv`` is what ``gdmvs train`` writes (held-out AbsRel at the
 training size every ``--eval-every`` steps); ``RUN/curve.jsonl`` holds one
@@ -42,7 +43,11 @@ def main(run: Path, out: Path) -> None:
     hs, ha, hd = zip(*held, strict=True)
     ax[1].plot(hs, ha, "o-", label="AbsRel")
     ax[1].plot(hs, hd, "^-", label="delta < 1.05")
-    ax[1].set_title("4 held-out procedural scenes, 192x256, 3 views")
+    cfg = json.loads((run / "train_config.json").read_text())
+    ax[1].set_title(
+        f"{cfg['eval_scenes']} held-out procedural scenes, "
+        f"{cfg['height']}x{cfg['width']}, {cfg['num_views']} views"
+    )
     for axis in ax:
         axis.set_xlabel("step (batch 2)")
         axis.set_ylim(0, 1)
