@@ -42,7 +42,9 @@ def main() -> None:
     p.add_argument("--size", type=int, nargs=2, action="append", help="H W (repeatable)")
     p.add_argument("--views", type=int, default=5)
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--iters", type=int, nargs=2, help="coarse and fine iterations")
     args = p.parse_args()
+    iters = tuple(args.iters) if args.iters else None
     specs = args.models or [str(bundled_weights_path())]
     sizes = args.size or [[256, 320]]
     out: dict[str, object] = {
@@ -51,9 +53,12 @@ def main() -> None:
         "size": sizes[0] if len(sizes) == 1 else sizes,
         "views": args.views,
         "dtype": args.dtype,
+        "iters": list(iters) if iters else None,
     }
     if len(sizes) == 1:
-        out["models"] = score(specs, heldout_scenes(args.scenes, *sizes[0], args.views), args.dtype)
+        out["models"] = score(
+            specs, heldout_scenes(args.scenes, *sizes[0], args.views), args.dtype, iters
+        )
     else:
         per_size = {}
         for h, w in sizes:
@@ -68,7 +73,9 @@ def main() -> None:
     print(json.dumps(out))
 
 
-def score(specs: list[str], scenes: list, dtype: str = "float32") -> dict[str, dict[str, float]]:
+def score(
+    specs: list[str], scenes: list, dtype: str = "float32", iters: tuple[int, ...] | None = None
+) -> dict[str, dict[str, float]]:
     rows = {}
     for spec in specs:
         net = model_for(spec)
@@ -78,7 +85,8 @@ def score(specs: list[str], scenes: list, dtype: str = "float32") -> dict[str, d
         half = dtype != "float32"
         with torch.inference_mode(), torch.autocast("cpu", getattr(torch, dtype), enabled=half):
             for s in scenes:
-                depth = net(s.images[None], s.K[None], s.poses[None]).depth[0].float()
+                out = net(s.images[None], s.K[None], s.poses[None], iters=iters)
+                depth = out.depth[0].float()
                 ratio = depth / s.depths[0]
                 worst = torch.maximum(ratio, 1 / ratio)
                 abs_rel += float((ratio - 1).abs().sum())
