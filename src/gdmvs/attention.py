@@ -115,7 +115,8 @@ class AttentionLayer(nn.Module):
             msg = linear_attention(q, k, v) if self.linear else full_attention(q, k, v)
             return self._tail(x, msg)
         if not self.linear:  # softmax attention is per row of N: chunk over N instead
-            rows = max(1, chunk // L) if chunk is not None else N
+            assert chunk is not None  # step < L only with a chunk
+            rows = max(1, chunk // L)
             out = torch.empty_like(x)
             for a in range(0, N, rows):
                 out[a : a + rows] = self.forward(x[a : a + rows])

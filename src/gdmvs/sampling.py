@@ -129,8 +129,6 @@ class EpipolarCost:
 
     def __init__(self, ref: Tensor, src: Tensor, levels: int, radius: int) -> None:
         B, S, C, h, w = src.shape
-        self.shape = (B, S, C, h, w)
-        self.levels, self.radius = levels, radius
         self.ref = ref.reshape(B, C, h * w)
         self.pyramid = feature_pyramid(src.reshape(B * S, C, h, w), levels)
         self.offsets = torch.arange(-radius, radius + 1, dtype=torch.float32, device=src.device)

@@ -82,6 +82,17 @@ def _vertex_records(
     return data
 
 
+def _vertex_document(data: np.ndarray) -> Any:
+    """The plyfile document of one ``vertex`` element, binary little-endian (header and data)."""
+    ply = _plyfile()
+    return ply.PlyData(
+        [ply.PlyElement.describe(data, "vertex")],
+        text=False,
+        byte_order="<",
+        comments=["written by gdmvs"],
+    )
+
+
 class PlyWriter:
     """Write a binary little-endian PLY point cloud in chunks, atomically.
 
@@ -146,13 +157,7 @@ class PlyWriter:
         self._open = False
         self._body.close()
         try:
-            ply = _plyfile()
-            doc = ply.PlyData(
-                [ply.PlyElement.describe(np.empty(self.count, self._dtype), "vertex")],
-                text=False,
-                byte_order="<",
-                comments=["written by gdmvs"],
-            )
+            doc = _vertex_document(np.empty(self.count, self._dtype))
             with atomic_write(self.path) as tmp, open(tmp, "wb") as out:
                 out.write(doc.header.encode("ascii") + b"\n")
                 with open(self._body_path, "rb") as body:
@@ -209,14 +214,7 @@ def write_ply(
         >>> cloud["xyz"].tolist(), cloud["rgb"][0].tolist()
         ([[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]], [255, 0, 0])
     """
-    data = _vertex_records(xyz, rgb, normals)
-    ply = _plyfile()
-    doc = ply.PlyData(
-        [ply.PlyElement.describe(data, "vertex")],
-        text=False,
-        byte_order="<",
-        comments=["written by gdmvs"],
-    )
+    doc = _vertex_document(_vertex_records(xyz, rgb, normals))
     with atomic_write(path) as tmp:
         doc.write(str(tmp))
 
