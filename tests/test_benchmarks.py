@@ -46,3 +46,50 @@ def test_eval_heldout_takes_iterations_and_dtype():
     assert 0 < ra["abs_rel"] < 10 and 0 <= ra["delta_1.05"] <= 1
     # Half precision changes the networks' arithmetic, not what is measured.
     assert abs(ra["abs_rel"] - rb["abs_rel"]) < 0.1 * ra["abs_rel"]
+
+
+def _load(script: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"_bench_{script}", ROOT / "benchmarks" / script)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_visibility_of_a_plane_seen_by_a_sideways_camera():
+    import torch
+
+    bd = _load("heldout_breakdown.py")
+    H, W, f, Z, b = 20, 40, 50.0, 5.0, 1.0
+    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]).expand(2, 3, 3)
+    poses = torch.eye(4).repeat(2, 1, 1)
+    poses[1, 0, 3] = -b  # the source sits b to the right: a point moves f b / Z = 10 px left
+    depths = torch.full((2, H, W), Z)
+    seen = bd.visible_in_sources(depths, K, poses)
+    u = torch.arange(W).expand(H, W)
+    assert torch.equal(seen, u - 10 >= 0)
+    # A source that sees a nearer surface everywhere sees none of the reference's.
+    depths[1] = 2.0
+    assert not bd.visible_in_sources(depths, K, poses).any()
+
+
+def test_depth_edges_mark_a_step_within_the_radius():
+    import torch
+
+    bd = _load("heldout_breakdown.py")
+    depth = torch.ones(8, 16)
+    depth[:, 8:] = 1.2
+    cols = bd.depth_edges(depth, jump=0.05, radius=2).any(dim=0).nonzero().flatten()
+    assert cols.tolist() == [6, 7, 8, 9]
+    assert not bd.depth_edges(depth, jump=0.5).any()  # log(1.2) = 0.18 < 0.5
+
+
+def test_heldout_breakdown_groups_cover_every_pixel():
+    out = _run("heldout_breakdown.py", "--scenes", "1", "--size", "64", "80")
+    groups = out["groups"]
+    assert abs(sum(g["fraction"] for g in groups.values()) - 1) < 1e-3
+    assert 0 <= out["delta_1.05"] <= 1 and 0.5 < out["ceiling_quarter_res"] <= 1
+    total = sum(g["fraction"] * g["delta_1.05"] for g in groups.values())
+    assert abs(total - out["delta_1.05"]) < 2e-3

@@ -8,6 +8,7 @@ shared machines).
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import subprocess
 import sys
@@ -140,3 +141,52 @@ def test_conventions_figure_script_runs(tmp_path):
 def test_committed_conventions_figure_is_a_png():
     width, height = check_png(ROOT / "docs" / "figures" / "conventions.png")
     assert width > height > 400
+
+
+def _fake_run(
+    folder: Path, steps_seconds: list[tuple[int, float]], scored: dict[int, float]
+) -> None:
+    """A minimal ``gdmvs train`` output folder: log.csv, train_config.json, curve.jsonl."""
+    folder.mkdir()
+    rows = ["step,seconds"] + [f"{s},{t}" for s, t in steps_seconds]
+    (folder / "log.csv").write_text("\n".join(rows) + "\n")
+    (folder / "train_config.json").write_text('{"height": 64, "width": 80}')
+    real = {"abs_rel": 0.2, "median_rel": 0.05, "delta_1.05": 0.5}
+    lines = []
+    for step, held in scored.items():
+        entry = {
+            "step": step,
+            "real": {"models": {f"{folder}/step{step}.safetensors": real}},
+            "heldout": {"models": {"x": {"abs_rel": held, "delta_1.05": 0.5}}},
+        }
+        lines.append(json.dumps(entry))
+    (folder / "curve.jsonl").write_text("\n".join(lines) + "\n")
+
+
+def test_lineage_curve_counts_cpu_hours_across_stages_and_resumes(tmp_path):
+    gen = load_module(ROOT / "docs" / "figures" / "make_lineage_curve.py")
+    # The second run was resumed after step 2: its clock restarts at 0.
+    _fake_run(tmp_path / "a", [(1, 900.0), (2, 1800.0)], {2: 0.3})
+    _fake_run(tmp_path / "b", [(1, 1800.0), (2, 3600.0), (3, 900.0), (4, 1800.0)], {4: 0.2})
+    hours = gen.run_hours(tmp_path / "b")
+    assert hours == {1: 1.0, 2: 2.0, 3: 2.5, 4: 3.0}  # 2 cores x wall time
+
+    extra = {
+        "init.safetensors": {"abs_rel": 0.5, "delta_1.05": 0.1},
+        f"{tmp_path / 'a'}/step1.safetensors": {"abs_rel": 0.4, "delta_1.05": 0.2},
+    }
+    real, held, bounds = gen.gather([tmp_path / "a", tmp_path / "b"], extra, 1.0)
+    # a starts after the initial weights' hour and lasts 1 hour; b starts at 2.0.
+    assert bounds == [(1.0, "64x80"), (2.0, "64x80")]
+    assert [r[0] for r in real] == [2.0, 5.0]
+    assert held == [(1.0, 0.5, 0.1), (1.5, 0.4, 0.2), (2.0, 0.3, 0.5), (5.0, 0.2, 0.5)]
+
+    heldout = tmp_path / "heldout.json"
+    heldout.write_text(json.dumps({"models": extra}))
+    out = tmp_path / "lineage.png"
+    cmd = [sys.executable, str(ROOT / "docs" / "figures" / "make_lineage_curve.py"), str(out)]
+    cmd += [str(tmp_path / "a"), str(tmp_path / "b"), "--heldout", str(heldout)]
+    cmd += ["--start-hours", "1.0"]
+    proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    check_png(out)

@@ -1,0 +1,134 @@
+"""Where a model's delta < 1.05 misses lie on the held-out procedural set; prints one JSON line.
+
+    python benchmarks/heldout_breakdown.py                      # bundled weights, 50 scenes
+    python benchmarks/heldout_breakdown.py runs/a/final.safetensors --scenes 10
+
+Each reference pixel is put in one of three groups, from the ground truth alone:
+
+- *edge*: within 2 px of a depth jump of more than 5% (``depth_edges``);
+- *not visible*: its ground-truth point lands in no source, or lands behind
+  that source's own surface (``visible_in_sources``, 1% depth tolerance);
+- *interior*: the rest, the pixels a matcher should get right.
+
+The figures: the fraction of pixels in each group, delta < 1.05 within each,
+and the ceiling a 1/4-resolution output sets (the ground truth average-pooled
+4x and bilinearly upsampled back, scored the same way). See docs/weights.md
+("What limits delta < 1.05").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from gdmvs.data.synthetic import heldout_scenes
+from gdmvs.weights import bundled_weights_path, load_model
+
+
+def visible_in_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.01) -> Tensor:
+    """Which reference pixels are seen by at least one source (float64 brute force).
+
+    Args:
+        depths: ``(V, H, W)`` ground-truth depth of every view; view 0 is the reference.
+        K: ``(V, 3, 3)`` intrinsics.
+        poses: ``(V, 4, 4)`` world-to-camera.
+        tol: relative depth agreement that counts as the same surface.
+
+    Returns:
+        ``(H, W)`` bool: the pixel's point projects inside a source (nearest
+        pixel) in front of it, where that source's own depth agrees within ``tol``.
+    """
+    D, Kd, T = depths.double(), K.double(), poses.double()
+    H, W = D.shape[-2:]
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
+    )
+    pix = torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
+    cam = torch.linalg.inv(Kd[0]) @ pix * D[0].reshape(1, -1)
+    world = torch.linalg.inv(T[0]) @ torch.cat([cam, torch.ones_like(cam[:1])])
+    seen = torch.zeros(H * W, dtype=torch.bool)
+    for j in range(1, D.shape[0]):
+        p = (T[j] @ world)[:3]
+        z = p[2]
+        uv = (Kd[j] @ p)[:2] / z.clamp_min(1e-12)
+        ui, vi = uv[0].round().long(), uv[1].round().long()
+        inside = (z > 0) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+        there = D[j][vi.clamp(0, H - 1), ui.clamp(0, W - 1)]
+        seen |= inside & ((there - z).abs() < tol * z)
+    return seen.reshape(H, W)
+
+
+def depth_edges(depth: Tensor, jump: float = 0.05, radius: int = 2) -> Tensor:
+    """``(H, W) -> (H, W)`` bool: a log-depth spread over ``jump`` within ``radius`` px."""
+    log = depth.log()[None, None]
+    k = 2 * radius + 1
+    spread = F.max_pool2d(log, k, 1, radius) + F.max_pool2d(-log, k, 1, radius)
+    return spread[0, 0] > jump
+
+
+def within(depth: Tensor, gt: Tensor, delta: float = 1.05) -> Tensor:
+    """``max(d/gt, gt/d) < delta`` per pixel."""
+    r = depth / gt
+    return torch.maximum(r, 1 / r) < delta
+
+
+def quarter_res_ceiling(gt: Tensor) -> Tensor:
+    """``(H, W)``: the ground truth average-pooled 4x and bilinearly upsampled back."""
+    low = F.avg_pool2d(gt[None, None], 4)
+    up = F.interpolate(low, size=gt.shape, mode="bilinear", align_corners=False)
+    return up[0, 0]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("model", nargs="?", help="weights file (default: the bundled weights)")
+    p.add_argument("--scenes", type=int, default=50)
+    p.add_argument("--size", type=int, nargs=2, default=[256, 320], metavar=("H", "W"))
+    p.add_argument("--views", type=int, default=5)
+    args = p.parse_args()
+    net = load_model(args.model or bundled_weights_path())
+    groups = ("interior", "edge", "not_visible")
+    n = dict.fromkeys(groups, 0)
+    hits = dict.fromkeys(groups, 0)
+    ceiling = dict.fromkeys(groups, 0)
+    with torch.inference_mode():
+        for s in heldout_scenes(args.scenes, *args.size, args.views):
+            gt = s.depths[0]
+            depth = net(s.images[None], s.K[None], s.poses[None]).depth[0].float()
+            edge = depth_edges(gt)
+            hidden = ~visible_in_sources(s.depths, s.K, s.poses) & ~edge
+            masks = {"interior": ~edge & ~hidden, "edge": edge, "not_visible": hidden}
+            hit, best = within(depth, gt), within(quarter_res_ceiling(gt), gt)
+            for g, m in masks.items():
+                n[g] += int(m.sum())
+                hits[g] += int((hit & m).sum())
+                ceiling[g] += int((best & m).sum())
+    total = sum(n.values())
+    print(
+        json.dumps(
+            {
+                "benchmark": "heldout_breakdown",
+                "model": args.model or "bundled",
+                "scenes": args.scenes,
+                "size": args.size,
+                "delta_1.05": round(sum(hits.values()) / total, 4),
+                "ceiling_quarter_res": round(sum(ceiling.values()) / total, 4),
+                "groups": {
+                    g: {
+                        "fraction": round(n[g] / total, 4),
+                        "delta_1.05": round(hits[g] / max(n[g], 1), 4),
+                        "ceiling_quarter_res": round(ceiling[g] / max(n[g], 1), 4),
+                    }
+                    for g in groups
+                },
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
