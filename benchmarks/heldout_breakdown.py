@@ -7,12 +7,15 @@ Each reference pixel is put in one of three groups, from the ground truth alone:
 
 - *edge*: within 2 px of a depth jump of more than 5% (``depth_edges``);
 - *not visible*: its ground-truth point lands in no source, or lands behind
-  that source's own surface (``visible_in_sources``, 1% depth tolerance);
+  that source's own surface (``seen_by_sources``, 1% depth tolerance);
 - *interior*: the rest, the pixels a matcher should get right.
 
 The figures: the fraction of pixels in each group, delta < 1.05 within each,
 and the ceiling a 1/4-resolution output sets (the ground truth average-pooled
-4x and bilinearly upsampled back, scored the same way). See docs/weights.md
+4x and bilinearly upsampled back, scored the same way). Interior pixels are
+also binned by their *tolerance* (``pixel_tolerance``): how far a 5% depth
+error moves the match in the source that sees it best, i.e. how precise the
+match must be, in image pixels, for the pixel to count. See docs/weights.md
 ("What limits delta < 1.05").
 """
 
@@ -29,8 +32,8 @@ from gdmvs.data.synthetic import heldout_scenes
 from gdmvs.weights import bundled_weights_path, load_model
 
 
-def visible_in_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.01) -> Tensor:
-    """Which reference pixels are seen by at least one source (float64 brute force).
+def seen_by_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.01) -> Tensor:
+    """Which reference pixels each source sees (float64 brute force).
 
     Args:
         depths: ``(V, H, W)`` ground-truth depth of every view; view 0 is the reference.
@@ -39,8 +42,9 @@ def visible_in_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.
         tol: relative depth agreement that counts as the same surface.
 
     Returns:
-        ``(H, W)`` bool: the pixel's point projects inside a source (nearest
-        pixel) in front of it, where that source's own depth agrees within ``tol``.
+        ``(V - 1, H, W)`` bool: the pixel's point projects inside the source
+        (nearest pixel), in front of it, where the source's own depth agrees
+        within ``tol``.
     """
     D, Kd, T = depths.double(), K.double(), poses.double()
     H, W = D.shape[-2:]
@@ -50,7 +54,7 @@ def visible_in_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.
     pix = torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
     cam = torch.linalg.inv(Kd[0]) @ pix * D[0].reshape(1, -1)
     world = torch.linalg.inv(T[0]) @ torch.cat([cam, torch.ones_like(cam[:1])])
-    seen = torch.zeros(H * W, dtype=torch.bool)
+    seen = []
     for j in range(1, D.shape[0]):
         p = (T[j] @ world)[:3]
         z = p[2]
@@ -58,8 +62,45 @@ def visible_in_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.
         ui, vi = uv[0].round().long(), uv[1].round().long()
         inside = (z > 0) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
         there = D[j][vi.clamp(0, H - 1), ui.clamp(0, W - 1)]
-        seen |= inside & ((there - z).abs() < tol * z)
-    return seen.reshape(H, W)
+        seen.append((inside & ((there - z).abs() < tol * z)).reshape(H, W))
+    return torch.stack(seen)
+
+
+def pixel_tolerance(
+    depth: Tensor, K: Tensor, poses: Tensor, seen_by: Tensor | None = None, delta: float = 1.05
+) -> Tensor:
+    """How far a depth error of ``delta`` moves each pixel's match, in the source it moves most.
+
+    Args:
+        depth: ``(H, W)`` reference ground truth.
+        K: ``(V, 3, 3)`` intrinsics, view 0 the reference.
+        poses: ``(V, 4, 4)`` world-to-camera.
+        seen_by: ``(V - 1, H, W)`` bool, the sources to consider per pixel (all if ``None``).
+        delta: the depth ratio.
+
+    Returns:
+        ``(H, W)`` float64 pixels: max over sources of the distance between the
+        projections of depth ``Z`` and ``delta Z`` (0 where no source counts).
+    """
+    Kd, T = K.double(), poses.double()
+    H, W = depth.shape
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
+    )
+    ray = torch.linalg.inv(Kd[0]) @ torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
+    best = torch.zeros(H * W, dtype=torch.float64)
+    for j in range(1, T.shape[0]):
+        rel = T[j] @ torch.linalg.inv(T[0])
+        uv = []
+        for z in (depth.double().reshape(1, -1), delta * depth.double().reshape(1, -1)):
+            p = rel[:3, :3] @ (ray * z) + rel[:3, 3:]
+            q = Kd[j] @ p
+            uv.append(q[:2] / q[2:].clamp_min(1e-12))
+        shift = (uv[0] - uv[1]).norm(dim=0)
+        if seen_by is not None:
+            shift = torch.where(seen_by[j - 1].reshape(-1), shift, torch.zeros_like(shift))
+        best = torch.maximum(best, shift)
+    return best.reshape(H, W)
 
 
 def depth_edges(depth: Tensor, jump: float = 0.05, radius: int = 2) -> Tensor:
@@ -92,21 +133,33 @@ def main() -> None:
     args = p.parse_args()
     net = load_model(args.model or bundled_weights_path())
     groups = ("interior", "edge", "not_visible")
+    bins = ((0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, float("inf")))
+    bin_n, bin_hits = [0] * len(bins), [0] * len(bins)
+    tolerances = []
     n = dict.fromkeys(groups, 0)
     hits = dict.fromkeys(groups, 0)
     ceiling = dict.fromkeys(groups, 0)
     with torch.inference_mode():
-        for s in heldout_scenes(args.scenes, *args.size, args.views):
+        h, w = args.size
+        for s in heldout_scenes(args.scenes, h, w, args.views):
             gt = s.depths[0]
             depth = net(s.images[None], s.K[None], s.poses[None]).depth[0].float()
             edge = depth_edges(gt)
-            hidden = ~visible_in_sources(s.depths, s.K, s.poses) & ~edge
+            seen = seen_by_sources(s.depths, s.K, s.poses)
+            hidden = ~seen.any(dim=0) & ~edge
             masks = {"interior": ~edge & ~hidden, "edge": edge, "not_visible": hidden}
             hit, best = within(depth, gt), within(quarter_res_ceiling(gt), gt)
             for g, m in masks.items():
                 n[g] += int(m.sum())
                 hits[g] += int((hit & m).sum())
                 ceiling[g] += int((best & m).sum())
+            tol = pixel_tolerance(gt, s.K, s.poses, seen)
+            inner = masks["interior"]
+            tolerances.append(tol[inner])
+            for i, (lo, hi) in enumerate(bins):
+                m = inner & (tol >= lo) & (tol < hi)
+                bin_n[i] += int(m.sum())
+                bin_hits[i] += int((hit & m).sum())
     total = sum(n.values())
     print(
         json.dumps(
@@ -124,6 +177,14 @@ def main() -> None:
                         "ceiling_quarter_res": round(ceiling[g] / max(n[g], 1), 4),
                     }
                     for g in groups
+                },
+                "interior_tolerance_px_median": round(float(torch.cat(tolerances).median()), 3),
+                "interior_by_tolerance_px": {
+                    f"{lo:g}-{hi:g}": {
+                        "fraction": round(bin_n[i] / max(n["interior"], 1), 4),
+                        "delta_1.05": round(bin_hits[i] / max(bin_n[i], 1), 4),
+                    }
+                    for i, (lo, hi) in enumerate(bins)
                 },
             }
         )

@@ -67,12 +67,16 @@ def test_visibility_of_a_plane_seen_by_a_sideways_camera():
     poses = torch.eye(4).repeat(2, 1, 1)
     poses[1, 0, 3] = -b  # the source sits b to the right: a point moves f b / Z = 10 px left
     depths = torch.full((2, H, W), Z)
-    seen = bd.visible_in_sources(depths, K, poses)
+    (seen,) = bd.seen_by_sources(depths, K, poses)
     u = torch.arange(W).expand(H, W)
     assert torch.equal(seen, u - 10 >= 0)
+    # A 5% deeper point moves 10 - 10 / 1.05 px along the baseline.
+    tol = bd.pixel_tolerance(depths[0], K, poses, seen[None])
+    assert torch.allclose(tol[seen], torch.tensor(10 - 10 / 1.05, dtype=torch.float64))
+    assert (tol[~seen] == 0).all()
     # A source that sees a nearer surface everywhere sees none of the reference's.
     depths[1] = 2.0
-    assert not bd.visible_in_sources(depths, K, poses).any()
+    assert not bd.seen_by_sources(depths, K, poses).any()
 
 
 def test_depth_edges_mark_a_step_within_the_radius():
@@ -93,3 +97,7 @@ def test_heldout_breakdown_groups_cover_every_pixel():
     assert 0 <= out["delta_1.05"] <= 1 and 0.5 < out["ceiling_quarter_res"] <= 1
     total = sum(g["fraction"] * g["delta_1.05"] for g in groups.values())
     assert abs(total - out["delta_1.05"]) < 2e-3
+    bins = out["interior_by_tolerance_px"].values()
+    assert (
+        abs(sum(b["fraction"] for b in bins) - 1) < 1e-3 and out["interior_tolerance_px_median"] > 0
+    )
