@@ -133,7 +133,7 @@ def main() -> None:
     args = p.parse_args()
     net = load_model(args.model or bundled_weights_path())
     groups = ("interior", "edge", "not_visible")
-    bins = ((0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, float("inf")))
+    bins = ((0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, float("inf")))
     bin_n, bin_hits = [0] * len(bins), [0] * len(bins)
     tolerances = []
     n = dict.fromkeys(groups, 0)
