@@ -107,11 +107,10 @@ def main() -> None:
     ax[1].axhline(0.70, color="grey", ls="--", label="delta < 1.05 at 0.70")
     ax[1].set_title("held-out procedural set (50 scenes, 256x320, 5 views)")
     for axis in ax:
-        for b, label in bounds:
+        for i, (b, label) in enumerate(bounds):
             axis.axvline(b, color="k", alpha=0.15)
-            axis.text(
-                b, 0.97, f" {label}", fontsize=7, va="top", transform=axis.get_xaxis_transform()
-            )
+            y = 0.97 - 0.06 * (i % 2)  # short stages sit close: alternate the heights
+            axis.text(b, y, f" {label}", fontsize=7, va="top", transform=axis.get_xaxis_transform())
         axis.set_xlabel("cumulative CPU-hours (2 cores)")
         axis.set_ylim(0, 0.8)
         axis.grid(alpha=0.3)
