@@ -28,12 +28,33 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from gdmvs import geometry as G
 from gdmvs.data.synthetic import heldout_scenes
 from gdmvs.weights import bundled_weights_path, load_model
 
 
+def project_into_sources(depth: Tensor, K: Tensor, poses: Tensor) -> tuple[Tensor, Tensor]:
+    """Where each reference pixel's point at ``depth`` lands in every source (float64).
+
+    Args:
+        depth: ``(H, W)`` reference depth.
+        K: ``(V, 3, 3)`` intrinsics, view 0 the reference.
+        poses: ``(V, 4, 4)`` world-to-camera.
+
+    Returns:
+        ``(uv, z)``: ``(V - 1, H W, 2)`` source pixels and ``(V - 1, H W)``
+        source depths (meaningful where ``z > 0``).
+    """
+    Kd, T = K.double(), poses.double()
+    H, W = depth.shape
+    pts = G.unproject(G.pixel_grid(H, W, torch.float64), depth.double().reshape(-1), Kd[0])
+    src = G.transform_points(G.relative_pose(T[0], T[1:]), pts.expand(T.shape[0] - 1, -1, -1))
+    z = src[..., 2]
+    return G.project(src, Kd[1:]), z
+
+
 def seen_by_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.01) -> Tensor:
-    """Which reference pixels each source sees (float64 brute force).
+    """Which reference pixels each source sees.
 
     Args:
         depths: ``(V, H, W)`` ground-truth depth of every view; view 0 is the reference.
@@ -46,24 +67,13 @@ def seen_by_sources(depths: Tensor, K: Tensor, poses: Tensor, tol: float = 0.01)
         (nearest pixel), in front of it, where the source's own depth agrees
         within ``tol``.
     """
-    D, Kd, T = depths.double(), K.double(), poses.double()
-    H, W = D.shape[-2:]
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
-    )
-    pix = torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
-    cam = torch.linalg.inv(Kd[0]) @ pix * D[0].reshape(1, -1)
-    world = torch.linalg.inv(T[0]) @ torch.cat([cam, torch.ones_like(cam[:1])])
-    seen = []
-    for j in range(1, D.shape[0]):
-        p = (T[j] @ world)[:3]
-        z = p[2]
-        uv = (Kd[j] @ p)[:2] / z.clamp_min(1e-12)
-        ui, vi = uv[0].round().long(), uv[1].round().long()
-        inside = (z > 0) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-        there = D[j][vi.clamp(0, H - 1), ui.clamp(0, W - 1)]
-        seen.append((inside & ((there - z).abs() < tol * z)).reshape(H, W))
-    return torch.stack(seen)
+    H, W = depths.shape[-2:]
+    uv, z = project_into_sources(depths[0], K, poses)
+    ui, vi = uv[..., 0].round().long(), uv[..., 1].round().long()
+    inside = (z > 0) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    views = torch.arange(1, depths.shape[0])[:, None]
+    there = depths.double()[views, vi.clamp(0, H - 1), ui.clamp(0, W - 1)]
+    return (inside & ((there - z).abs() < tol * z)).reshape(-1, H, W)
 
 
 def pixel_tolerance(
@@ -82,25 +92,13 @@ def pixel_tolerance(
         ``(H, W)`` float64 pixels: max over sources of the distance between the
         projections of depth ``Z`` and ``delta Z`` (0 where no source counts).
     """
-    Kd, T = K.double(), poses.double()
-    H, W = depth.shape
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
-    )
-    ray = torch.linalg.inv(Kd[0]) @ torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
-    best = torch.zeros(H * W, dtype=torch.float64)
-    for j in range(1, T.shape[0]):
-        rel = T[j] @ torch.linalg.inv(T[0])
-        uv = []
-        for z in (depth.double().reshape(1, -1), delta * depth.double().reshape(1, -1)):
-            p = rel[:3, :3] @ (ray * z) + rel[:3, 3:]
-            q = Kd[j] @ p
-            uv.append(q[:2] / q[2:].clamp_min(1e-12))
-        shift = (uv[0] - uv[1]).norm(dim=0)
-        if seen_by is not None:
-            shift = torch.where(seen_by[j - 1].reshape(-1), shift, torch.zeros_like(shift))
-        best = torch.maximum(best, shift)
-    return best.reshape(H, W)
+    near, _ = project_into_sources(depth, K, poses)
+    far, _ = project_into_sources(delta * depth, K, poses)
+    shift = (near - far).norm(dim=-1)
+    if seen_by is not None:
+        shift = torch.where(seen_by.reshape(shift.shape), shift, torch.zeros_like(shift))
+    best: Tensor = shift.amax(dim=0)
+    return best.reshape(depth.shape)
 
 
 def depth_edges(depth: Tensor, jump: float = 0.05, radius: int = 2) -> Tensor:
