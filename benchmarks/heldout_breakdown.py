@@ -15,8 +15,11 @@ and the ceiling a 1/4-resolution output sets (the ground truth average-pooled
 4x and bilinearly upsampled back, scored the same way). Interior pixels are
 also binned by their *tolerance* (``pixel_tolerance``): how far a 5% depth
 error moves the match in the source that sees it best, i.e. how precise the
-match must be, in image pixels, for the pixel to count. See docs/weights.md
-("What limits delta < 1.05").
+match must be, in image pixels, for the pixel to count. And they are binned
+by how far off the network's own intermediate depths were there: the 1/16
+global-search initialisation and the coarse stage's last iteration (1/4),
+each read at the nearest stage pixel, so the final score can be set against
+the start it had. See docs/weights.md ("What limits delta < 1.05").
 """
 
 from __future__ import annotations
@@ -115,6 +118,18 @@ def within(depth: Tensor, gt: Tensor, delta: float = 1.05) -> Tensor:
     return torch.maximum(r, 1 / r) < delta
 
 
+def at_full_res(depth: Tensor, size: tuple[int, int], stride: int) -> Tensor:
+    """``(h, w) -> (H, W)``: a stage's depth at every input pixel, from its nearest stage pixel.
+
+    Stage pixel ``j`` sits on input pixel ``stride j`` (docs/design.md), so input
+    pixel ``x`` reads stage pixel ``floor((x + stride / 2) / stride)``, clamped to the grid.
+    """
+    H, W = size
+    rows = ((torch.arange(H) + stride // 2) // stride).clamp_max(depth.shape[0] - 1)
+    cols = ((torch.arange(W) + stride // 2) // stride).clamp_max(depth.shape[1] - 1)
+    return depth[rows][:, cols]
+
+
 def quarter_res_ceiling(gt: Tensor) -> Tensor:
     """``(H, W)``: the ground truth average-pooled 4x and bilinearly upsampled back."""
     low = F.avg_pool2d(gt[None, None], 4)
@@ -133,6 +148,10 @@ def main() -> None:
     groups = ("interior", "edge", "not_visible")
     bins = ((0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, float("inf")))
     bin_n, bin_hits = [0] * len(bins), [0] * len(bins)
+    errs = ((0.0, 0.05), (0.05, 0.15), (0.15, 0.5), (0.5, float("inf")))
+    stages = {"init_1/16": 16, "coarse_1/4": 4}
+    err_n = {k: [0] * len(errs) for k in stages}
+    err_hits = {k: [0] * len(errs) for k in stages}
     tolerances = []
     n = dict.fromkeys(groups, 0)
     hits = dict.fromkeys(groups, 0)
@@ -141,7 +160,8 @@ def main() -> None:
         h, w = args.size
         for s in heldout_scenes(args.scenes, h, w, args.views):
             gt = s.depths[0]
-            depth = net(s.images[None], s.K[None], s.poses[None]).depth[0].float()
+            out = net(s.images[None], s.K[None], s.poses[None])
+            depth = out.depth[0].float()
             edge = depth_edges(gt)
             seen = seen_by_sources(s.depths, s.K, s.poses)
             hidden = ~seen.any(dim=0) & ~edge
@@ -158,6 +178,13 @@ def main() -> None:
                 m = inner & (tol >= lo) & (tol < hi)
                 bin_n[i] += int(m.sum())
                 bin_hits[i] += int((hit & m).sum())
+            for k, d in (("init_1/16", out.init_depth), ("coarse_1/4", out.coarse_depths[-1])):
+                r = at_full_res(d[0].float(), (h, w), stages[k]) / gt
+                off = torch.maximum(r, 1 / r) - 1  # below 0.05 is within the delta < 1.05 tolerance
+                for i, (lo, hi) in enumerate(errs):
+                    m = inner & (off >= lo) & (off < hi)
+                    err_n[k][i] += int(m.sum())
+                    err_hits[k][i] += int((hit & m).sum())
     total = sum(n.values())
     print(
         json.dumps(
@@ -183,6 +210,16 @@ def main() -> None:
                         "delta_1.05": round(bin_hits[i] / max(bin_n[i], 1), 4),
                     }
                     for i, (lo, hi) in enumerate(bins)
+                },
+                "interior_by_stage_error": {
+                    k: {
+                        f"{lo:g}-{hi:g}": {
+                            "fraction": round(err_n[k][i] / max(n["interior"], 1), 4),
+                            "delta_1.05": round(err_hits[k][i] / max(err_n[k][i], 1), 4),
+                        }
+                        for i, (lo, hi) in enumerate(errs)
+                    }
+                    for k in stages
                 },
             }
         )
