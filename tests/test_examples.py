@@ -190,3 +190,32 @@ def test_lineage_curve_counts_cpu_hours_across_stages_and_resumes(tmp_path):
     proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     check_png(out)
+
+
+def test_training_curve_draws_a_resumed_run(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    # Resumed after step 2: the clock restarts; the held-out columns are filled every 2 steps.
+    rows = [
+        "step,seconds,abs_rel,delta_1.05",
+        "1,900,,",
+        "2,1800,0.3,0.4",
+        "3,900,,",
+        "4,1800,0.2,0.5",
+    ]
+    (run / "log.csv").write_text("\n".join(rows) + "\n")
+    cfg = {"eval_scenes": 4, "height": 64, "width": 80, "num_views": 3}
+    (run / "train_config.json").write_text(json.dumps(cfg))
+    real = {"models": {"m": {"abs_rel": 0.2, "median_rel": 0.05, "delta_1.05": 0.5}}}
+    lines = [json.dumps({"step": s, "real": real}) for s in (2, 4)]
+    (run / "curve.jsonl").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "curve.png"
+    cmd = [
+        sys.executable,
+        str(ROOT / "docs" / "figures" / "make_training_curve.py"),
+        str(run),
+        str(out),
+    ]
+    proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    check_png(out)

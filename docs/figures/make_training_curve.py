@@ -6,6 +6,8 @@
 ``RUN/log.csv`` is what ``gdmvs train`` writes (held-out AbsRel at the
 training size every ``--eval-every`` steps); ``RUN/curve.jsonl`` holds one
 line per scored checkpoint, ``{"step": N, "real": <eval_real.py output>}``.
+The CPU-hours axis undoes the clock restart of a resumed run, as
+``make_lineage_curve.py`` does.
 """
 
 from __future__ import annotations
@@ -19,6 +21,13 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+from make_lineage_curve import run_hours  # this folder is on sys.path when run as a script
+
+
+def cpu_hours_per_step(run: Path) -> float:
+    """RUN's CPU-hours per step over the whole run (2 cores, the clock of each resume added)."""
+    hours = run_hours(run)
+    return hours[max(hours)] / max(hours)
 
 
 def main(run: Path, out: Path) -> None:
@@ -27,7 +36,7 @@ def main(run: Path, out: Path) -> None:
     held = [
         (int(r["step"]), float(r["abs_rel"]), float(r["delta_1.05"])) for r in rows if r["abs_rel"]
     ]
-    seconds = {int(r["step"]): float(r["seconds"]) for r in rows}
+    per_step = cpu_hours_per_step(run)
     real = []
     for line in (run / "curve.jsonl").read_text().splitlines():
         d = json.loads(line)
@@ -56,8 +65,8 @@ def main(run: Path, out: Path) -> None:
     top = ax[0].secondary_xaxis(
         "top",
         functions=(
-            lambda x: x * 2 * seconds[max(seconds)] / max(seconds) / 3600,
-            lambda h: h * 3600 / (2 * seconds[max(seconds)] / max(seconds)),
+            lambda x: x * per_step,
+            lambda h: h / per_step,
         ),
     )
     top.set_xlabel("CPU-hours (2 cores)")
