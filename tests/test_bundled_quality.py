@@ -21,8 +21,8 @@ from gdmvs.data.synthetic import heldout_scenes
 ROOT = Path(__file__).resolve().parents[1]
 
 # What the bundled weights reach (docs/weights.md), and the guards a little under.
-HELDOUT_SCENE0_ABS_REL = 0.14  # held-out scene 0, 256x320, 5 views: 0.126
-REAL_ABS_REL = 0.085  # Middlebury Motorcycle at 640 px wide: 0.0735
+HELDOUT_SCENE0_ABS_REL = 0.15  # held-out scene 0, 256x320, 5 views: 0.136
+REAL_ABS_REL = 0.075  # Middlebury Motorcycle at 640 px wide: 0.0656
 
 
 @pytest.mark.slow
