@@ -18,8 +18,9 @@ error moves the match in the source that sees it best, i.e. how precise the
 match must be, in image pixels, for the pixel to count. And they are binned
 by how far off the network's own intermediate depths were there: the 1/16
 global-search initialisation and the coarse stage's last iteration (1/4),
-each read at the nearest stage pixel, so the final score can be set against
-the start it had. See docs/weights.md ("What limits delta < 1.05").
+each read at the nearest stage pixel (``gdmvs.sampling.stride_nearest``),
+so the final score can be set against the start it had. See
+docs/weights.md ("What limits delta < 1.05").
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from torch import Tensor
 
 from gdmvs import geometry as G
 from gdmvs.data.synthetic import heldout_scenes
+from gdmvs.sampling import stride_nearest
 from gdmvs.weights import bundled_weights_path, load_model
 
 
@@ -112,22 +114,15 @@ def depth_edges(depth: Tensor, jump: float = 0.05, radius: int = 2) -> Tensor:
     return spread[0, 0] > jump
 
 
+def depth_ratio(depth: Tensor, gt: Tensor) -> Tensor:
+    """``max(d/gt, gt/d)`` per pixel, the quantity delta thresholds."""
+    r = depth / gt
+    return torch.maximum(r, 1 / r)
+
+
 def within(depth: Tensor, gt: Tensor, delta: float = 1.05) -> Tensor:
     """``max(d/gt, gt/d) < delta`` per pixel."""
-    r = depth / gt
-    return torch.maximum(r, 1 / r) < delta
-
-
-def at_full_res(depth: Tensor, size: tuple[int, int], stride: int) -> Tensor:
-    """``(h, w) -> (H, W)``: a stage's depth at every input pixel, from its nearest stage pixel.
-
-    Stage pixel ``j`` sits on input pixel ``stride j`` (docs/design.md), so input
-    pixel ``x`` reads stage pixel ``floor((x + stride / 2) / stride)``, clamped to the grid.
-    """
-    H, W = size
-    rows = ((torch.arange(H) + stride // 2) // stride).clamp_max(depth.shape[0] - 1)
-    cols = ((torch.arange(W) + stride // 2) // stride).clamp_max(depth.shape[1] - 1)
-    return depth[rows][:, cols]
+    return depth_ratio(depth, gt) < delta
 
 
 def quarter_res_ceiling(gt: Tensor) -> Tensor:
@@ -149,7 +144,7 @@ def main() -> None:
     bins = ((0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 4.0), (4.0, 8.0), (8.0, float("inf")))
     bin_n, bin_hits = [0] * len(bins), [0] * len(bins)
     errs = ((0.0, 0.05), (0.05, 0.15), (0.15, 0.5), (0.5, float("inf")))
-    stages = {"init_1/16": 16, "coarse_1/4": 4}
+    stages = ("init_1/16", "coarse_1/4")
     err_n = {k: [0] * len(errs) for k in stages}
     err_hits = {k: [0] * len(errs) for k in stages}
     tolerances = []
@@ -178,9 +173,12 @@ def main() -> None:
                 m = inner & (tol >= lo) & (tol < hi)
                 bin_n[i] += int(m.sum())
                 bin_hits[i] += int((hit & m).sum())
-            for k, d in (("init_1/16", out.init_depth), ("coarse_1/4", out.coarse_depths[-1])):
-                r = at_full_res(d[0].float(), (h, w), stages[k]) / gt
-                off = torch.maximum(r, 1 / r) - 1  # below 0.05 is within the delta < 1.05 tolerance
+            for k, d, stride in (
+                ("init_1/16", out.init_depth, 16),
+                ("coarse_1/4", out.coarse_depths[-1], 4),
+            ):
+                # below 0.05 is within the delta < 1.05 tolerance
+                off = depth_ratio(stride_nearest(d[0].float(), stride, (h, w)), gt) - 1
                 for i, (lo, hi) in enumerate(errs):
                     m = inner & (off >= lo) & (off < hi)
                     err_n[k][i] += int(m.sum())

@@ -103,17 +103,6 @@ def test_heldout_breakdown_groups_cover_every_pixel():
     )
 
 
-def test_stage_pixels_are_read_at_their_nearest_input_pixel():
-    import torch
-
-    bd = _load("heldout_breakdown.py")
-    stage = torch.arange(6.0).reshape(2, 3)  # stage pixel j sits on input pixel 4 j
-    full = bd.at_full_res(stage, (6, 11), 4)
-    # input columns 0-1 -> 0, 2-5 -> 1, 6-10 -> 2 (the last clamped); rows 0-1 -> 0, 2-5 -> 1
-    assert full[0].tolist() == [0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 2]
-    assert full[:, 0].tolist() == [0, 0, 3, 3, 3, 3]
-
-
 def test_heldout_breakdown_stage_errors_add_up_to_the_interior_score():
     out = _run("heldout_breakdown.py", "--scenes", "1", "--size", "64", "80")
     interior = out["groups"]["interior"]["delta_1.05"]

@@ -18,7 +18,7 @@ from gdmvs import geometry as G
 from gdmvs import sampling
 from gdmvs.encoders import Encoder
 from gdmvs.model import GDPoseMVS, InitSearch, ModelOutput, search_initial_depth
-from gdmvs.sampling import EpipolarCost, stride_upsample
+from gdmvs.sampling import EpipolarCost, stride_nearest, stride_upsample
 from gdmvs.train import _subsample_gt, search_loss, sequence_loss
 
 
@@ -223,6 +223,17 @@ def test_stride_upsample_puts_input_pixels_on_multiples_of_the_factor():
     torch.testing.assert_close(up[..., ::4, ::4], x)
     # Between two samples, linear interpolation.
     torch.testing.assert_close(up[..., 0, 2], 0.5 * (x[..., 0, 0] + x[..., 0, 1]))
+
+
+def test_stride_nearest_reads_the_nearest_stage_pixel():
+    stage = torch.arange(6.0).reshape(2, 3)  # stage pixel j sits on input pixel 4 j
+    full = stride_nearest(stage, 4, (6, 11))
+    # input columns 0-1 -> 0, 2-5 -> 1, 6-10 -> 2 (the last clamped); rows 0-1 -> 0, 2-5 -> 1
+    assert full[0].tolist() == [0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 2]
+    assert full[:, 0].tolist() == [0, 0, 3, 3, 3, 3]
+    # Leading dimensions and bool masks pass through.
+    mask = torch.rand(2, 2, 3) > 0.5
+    assert torch.equal(stride_nearest(mask, 4, (6, 11))[1], stride_nearest(mask[1], 4, (6, 11)))
 
 
 def test_search_finds_the_plane_with_known_features():

@@ -18,7 +18,7 @@ from gdmvs.config import ModelConfig, StageConfig
 from gdmvs.encoders import Encoder
 from gdmvs.geometry import scale_intrinsics
 from gdmvs.refine import DisparityEncoder, UpdateBlock, convex_upsample, masked_softmax, uncertainty
-from gdmvs.sampling import EpipolarCost, epipolar_search, stride_upsample
+from gdmvs.sampling import EpipolarCost, epipolar_search, stride_nearest, stride_upsample
 
 __all__ = [
     "GDPoseMVS",
@@ -385,11 +385,7 @@ class GDPoseMVS(nn.Module):
         fine_up, fine_hidden, mask, seen = self._stage(
             self.fine, st_f, f4, c4, depth_c, ref_T_src, n_f, every
         )
-        rows = (torch.arange(H, device=seen.device) + 2) // 4  # nearest 1/4 pixel: 4 j
-        cols = (torch.arange(W, device=seen.device) + 2) // 4
-        seen_full = seen.reshape(B, *st_f.size)[:, rows.clamp_max(st_f.size[0] - 1)][
-            :, :, cols.clamp_max(st_f.size[1] - 1)
-        ]
+        seen_full = stride_nearest(seen.reshape(B, *st_f.size), 4, (H, W))
         conf = self.fine.update.confidence(fine_hidden)
         conf = convex_upsample(conf, mask, 4) if mask is not None else stride_upsample(conf, 4)
         conf_logits = conf[:, 0, :H, :W].float()

@@ -12,6 +12,7 @@ __all__ = [
     "correlate_along",
     "epipolar_search",
     "feature_pyramid",
+    "stride_nearest",
     "stride_upsample",
 ]
 
@@ -186,6 +187,32 @@ def stride_upsample(x: Tensor, factor: int, size: tuple[int, int] | None = None)
         x.float(), grid, mode="bilinear", padding_mode="border", align_corners=False
     )
     return out.to(x.dtype)
+
+
+def stride_nearest(x: Tensor, factor: int, size: tuple[int, int]) -> Tensor:
+    """Nearest-pixel upsampling for maps whose pixel ``j`` sits on output pixel ``factor * j``.
+
+    The convention of :func:`stride_upsample`, without interpolation (for
+    masks, or to read a stage's own values): output pixel ``p`` takes input
+    pixel ``floor((p + factor / 2) / factor)``, the one nearest ``p / factor``,
+    clamped to the grid.
+
+    Args:
+        x: ``(..., h, w)``, any dtype.
+        factor: integer upsampling factor f.
+        size: output ``(H, W)``.
+
+    Returns:
+        ``(..., H, W)``, the dtype of ``x``.
+
+    Example:
+        >>> stride_nearest(torch.tensor([[0, 4]]), 4, (1, 8))[0]
+        tensor([0, 0, 4, 4, 4, 4, 4, 4])
+    """
+    H, W = size
+    rows = ((torch.arange(H, device=x.device) + factor // 2) // factor).clamp_max(x.shape[-2] - 1)
+    cols = ((torch.arange(W, device=x.device) + factor // 2) // factor).clamp_max(x.shape[-1] - 1)
+    return x[..., rows, :][..., cols]
 
 
 def epipolar_search(
