@@ -21,11 +21,13 @@ from torch import Tensor
 from gdmvs.errors import InputError, InputTypeError, check_finite
 from gdmvs.geometry import camera_centers, inverse_pose, pixel_grid, transform_points, unproject
 from gdmvs.model import GDPoseMVS
+from gdmvs.patchmatch import PatchMatchConfig, patchmatch_refine
 from gdmvs.sampling import stride_upsample
 from gdmvs.weights import load_model
 
 __all__ = [
     "MIN_IMAGE_SIZE",
+    "REFINEMENTS",
     "ZERO_BASELINE",
     "DepthPredictor",
     "DepthResult",
@@ -39,6 +41,9 @@ MIN_IMAGE_SIZE = 32
 
 ArrayLike = Any  # torch.Tensor or numpy.ndarray; checked at run time
 
+REFINEMENTS = ("patchmatch", None)
+"""What ``refine=`` accepts: the PatchMatch refinement, or ``None`` (the network's output)."""
+
 
 @dataclass(frozen=True)
 class DepthResult:
@@ -49,14 +54,21 @@ class DepthResult:
     Attributes:
         depth: metric z-depth in the reference camera, in the unit of the
             poses' translations; positive and finite everywhere.
-        confidence: in [0, 1], the network's estimate that the depth is within
-            5% (in inverse depth).
+        confidence: in [0, 1]. Without refinement, the network's estimate
+            that the depth is within 5% (in inverse depth); refined,
+            ``1 - cost`` (the photometric cost, ``1 - NCC``) where the
+            refinement matched the pixel, the network's confidence where the
+            window had no texture (the network's depth is kept there) and 0
+            where no source sees the pixel's point (its depth was filled in).
         iterations: when asked for, the depth after every iteration, coarse
             then fine, each upsampled to the input resolution; else empty.
         scale: the scene scale (mean reference-source baseline) the network
             ran in, ``()`` or ``(B,)``.
         seen: bool, ``True`` where some source sees the pixel's match; elsewhere
             the depth is a fill-in that no source supports.
+        normals: with ``refine="patchmatch"``, ``(H, W, 3)`` / ``(B, H, W, 3)``
+            unit surface normals in the reference camera's frame (OpenCV axes),
+            facing the camera; else ``None``.
     """
 
     depth: Tensor
@@ -64,14 +76,16 @@ class DepthResult:
     iterations: tuple[Tensor, ...]
     scale: Tensor
     seen: Tensor | None = None
+    normals: Tensor | None = None
 
     def to_numpy(self) -> dict[str, np.ndarray]:
         """The result as float32 numpy arrays (on the CPU).
 
         Returns:
             ``depth`` and ``confidence`` ``(H, W)`` / ``(B, H, W)``, ``scale``,
-            ``seen`` (bool), and, when iterations were asked for,
-            ``iterations`` stacked as ``(T, H, W)`` / ``(T, B, H, W)``.
+            ``seen`` (bool), ``normals`` when refined, and, when iterations
+            were asked for, ``iterations`` stacked as ``(T, H, W)`` /
+            ``(T, B, H, W)``.
         """
         out = {
             "depth": self.depth.detach().float().cpu().numpy(),
@@ -80,6 +94,8 @@ class DepthResult:
         }
         if self.seen is not None:
             out["seen"] = self.seen.detach().cpu().numpy()
+        if self.normals is not None:
+            out["normals"] = self.normals.detach().float().cpu().numpy()
         if self.iterations:
             out["iterations"] = torch.stack(self.iterations).detach().float().cpu().numpy()
         return out
@@ -494,8 +510,11 @@ class DepthPredictor:
         iters: tuple[int, int] | None = None,
         return_iterations: bool = False,
         dtype: torch.dtype = torch.float32,
+        refine: str | None = "patchmatch",
+        patchmatch: PatchMatchConfig | None = None,
     ) -> DepthResult:
         """Estimate the reference depth; see :func:`estimate_depth`."""
+        _check_refine(refine, patchmatch)
         images, Kt, Pt, batched = prepare_inputs(ref, srcs, K, poses)
         if iters is not None and (len(iters) != 2 or min(iters) < 0):
             raise InputError("iters", "(coarse, fine) iteration counts, each >= 0", str(iters))
@@ -527,10 +546,66 @@ class DepthPredictor:
         depth, conf, scale, seen = out.depth.float(), out.confidence.float(), out.scale, out.seen
         its = tuple(d.float() for d in its)
         assert seen is not None
+        normals = None
+        if refine == "patchmatch":
+            depth, conf, seen, normals = _refine(
+                images.to(self.device),
+                Kt.to(self.device),
+                Pt.to(self.device),
+                depth,
+                conf,
+                patchmatch,
+            )
         if not batched:
             depth, conf, scale, seen = depth[0], conf[0], scale[0], seen[0]
+            normals = None if normals is None else normals[0]
             its = tuple(d[0] for d in its)
-        return DepthResult(depth=depth, confidence=conf, iterations=its, scale=scale, seen=seen)
+        return DepthResult(
+            depth=depth, confidence=conf, iterations=its, scale=scale, seen=seen, normals=normals
+        )
+
+
+def _check_refine(refine: object, patchmatch: object) -> None:
+    if refine not in REFINEMENTS:
+        raise InputError("refine", "'patchmatch' or None", repr(refine))
+    if patchmatch is not None and not isinstance(patchmatch, PatchMatchConfig):
+        raise InputTypeError(
+            "patchmatch", "a gdmvs.patchmatch.PatchMatchConfig or None", patchmatch
+        )
+    if patchmatch is not None and refine is None:
+        raise InputError("patchmatch", "no settings when refine=None", "a PatchMatchConfig")
+
+
+def _refine(
+    images: Tensor,
+    K: Tensor,
+    poses: Tensor,
+    depth: Tensor,
+    confidence: Tensor,
+    config: PatchMatchConfig | None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The PatchMatch refinement of each batch item (docs/design.md); float32 throughout.
+
+    Returns the refined ``depth``, ``confidence`` and ``seen`` ``(B, H, W)``
+    and ``normals`` ``(B, H, W, 3)`` (see :class:`DepthResult`).
+    """
+    with torch.autocast(images.device.type, enabled=False):
+        outs = [
+            patchmatch_refine(images[b], K[b], poses[b], depth[b], confidence[b], config)
+            for b in range(images.shape[0])
+        ]
+        conf = torch.stack(
+            [
+                torch.where(
+                    r.matched,
+                    (1.0 - r.cost).clamp(0.0, 1.0),
+                    torch.where(r.hidden, torch.zeros_like(c), c),
+                )
+                for r, c in zip(outs, confidence, strict=True)
+            ]
+        )
+        seen = torch.stack([~r.hidden for r in outs])
+    return torch.stack([r.depth for r in outs]), conf, seen, torch.stack([r.normals for r in outs])
 
 
 def _check_dtype(dtype: object, device: torch.device) -> None:
@@ -552,6 +627,8 @@ def estimate_depth(
     device: str | torch.device | None = None,
     return_iterations: bool = False,
     dtype: torch.dtype = torch.float32,
+    refine: str | None = "patchmatch",
+    patchmatch: PatchMatchConfig | None = None,
 ) -> DepthResult:
     """Estimate the metric depth of a reference view from calibrated source views.
 
@@ -579,6 +656,11 @@ def estimate_depth(
             geometry, the sampling positions, the cost sampling and the
             fusion of the sources stay float32, and so do the results
             (docs/performance.md has the accuracy and speed of each).
+        refine: ``"patchmatch"`` (default): the network's depth seeds a
+            range-free, full-resolution PatchMatch refinement
+            (:mod:`gdmvs.patchmatch`, docs/design.md), which also gives
+            ``normals``; ``None``: the network's output as it is (the paper's).
+        patchmatch: the refinement's settings; default ``PatchMatchConfig()``.
 
     Returns:
         :class:`DepthResult` (float32), on ``device``; inputs are never modified.
@@ -603,5 +685,13 @@ def estimate_depth(
     """
     predictor = DepthPredictor(weights=weights, model=model, device=device)
     return predictor(
-        ref, srcs, K, poses, iters=iters, return_iterations=return_iterations, dtype=dtype
+        ref,
+        srcs,
+        K,
+        poses,
+        iters=iters,
+        return_iterations=return_iterations,
+        dtype=dtype,
+        refine=refine,
+        patchmatch=patchmatch,
     )

@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 
 from gdmvs.errors import InputError, InputTypeError, check_finite, check_shape, where
 from gdmvs.geometry import (
+    depth_normals,
     inverse_pose,
     pixel_grid,
     project,
@@ -616,52 +617,6 @@ def _as_rgb(x: object, arg: str, view: int, shape: tuple[int, int]) -> np.ndarra
     return arr
 
 
-def _camera_normals(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Return ``(H, W, 3)`` unit camera-frame normals of a depth map, facing the camera.
-
-    Tangents are central differences of the back-projected points where both
-    neighbours are valid, one-sided where only one is; the normal is their
-    cross product. Where it is undefined (isolated pixels) the normal is the
-    direction back to the camera, so that it is always a unit vector.
-    """
-    h, w = depth.shape
-    rays = unproject(
-        pixel_grid(h, w, depth.dtype, depth.device), torch.ones_like(depth).reshape(-1), K
-    )
-    rays = rays.reshape(h, w, 3)
-    X = rays * depth[..., None]
-    valid = depth > 0
-
-    def tangent(dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-        n = X.shape[dim]
-        nxt_X, prv_X = torch.zeros_like(X), torch.zeros_like(X)
-        nxt_v, prv_v = torch.zeros_like(valid), torch.zeros_like(valid)
-        nxt_X.narrow(dim, 0, n - 1).copy_(X.narrow(dim, 1, n - 1))
-        prv_X.narrow(dim, 1, n - 1).copy_(X.narrow(dim, 0, n - 1))
-        nxt_v.narrow(dim, 0, n - 1).copy_(valid.narrow(dim, 1, n - 1))
-        prv_v.narrow(dim, 1, n - 1).copy_(valid.narrow(dim, 0, n - 1))
-        fwd_ok, bwd_ok = (valid & nxt_v)[..., None], (valid & prv_v)[..., None]
-        fwd, bwd = nxt_X - X, X - prv_X
-        both = fwd_ok & bwd_ok
-        tan = torch.where(
-            both, 0.5 * (fwd + bwd), torch.where(fwd_ok, fwd, torch.where(bwd_ok, bwd, 0.0))
-        )
-        return tan, (fwd_ok | bwd_ok)[..., 0]
-
-    du, ok_u = tangent(1)
-    dv, ok_v = tangent(0)
-    # x right, y down: dv x du points towards the camera for a visible surface.
-    n = torch.linalg.cross(dv, du, dim=-1)
-    norm = n.norm(dim=-1, keepdim=True)
-    ok = ok_u & ok_v & (norm[..., 0] > 0)
-    n = n / torch.where(ok[..., None], norm, torch.ones_like(norm))
-    to_cam = -rays / rays.norm(dim=-1, keepdim=True)
-    n = torch.where(ok[..., None], n, to_cam)
-    # Grazing or noisy patches can flip the cross product; face the camera always.
-    flip = (n * to_cam).sum(-1, keepdim=True) < 0
-    return torch.where(flip, -n, n)
-
-
 def _points_of_view(
     filtered: FilteredDepth,
     K: torch.Tensor,
@@ -681,7 +636,7 @@ def _points_of_view(
     colours = np.ascontiguousarray(rgb[keep.cpu().numpy()])
     if not normals:
         return xyz, colours, None
-    n_cam = _camera_normals(depth, K).reshape(-1, 3)[flat_keep]
+    n_cam = depth_normals(depth, K).reshape(-1, 3)[flat_keep]
     return xyz, colours, (n_cam @ R.T).cpu().numpy().astype(np.float32)
 
 

@@ -34,6 +34,7 @@ __all__ = [
     "clip_line_to_image",
     "depth_from_lam",
     "depth_from_match",
+    "depth_normals",
     "epipolar_lines",
     "epipoles",
     "fuse_inverse_depth",
@@ -796,3 +797,64 @@ def point_rays(
     r0 = torch.nn.functional.normalize(X, dim=-1)
     ri = torch.nn.functional.normalize(X - centre, dim=-1)
     return r0, ri
+
+
+def depth_normals(depth: Tensor, K: Tensor) -> Tensor:
+    """Unit surface normals of a depth map in its camera's frame, facing the camera.
+
+    Tangents are central differences of the back-projected points where both
+    neighbours along a row (column) are valid (depth > 0), one-sided where only
+    one is; the normal is their cross product. Where that is undefined (an
+    isolated pixel, a degenerate patch) the normal is the unit vector back to
+    the camera, so every entry is a unit vector; grazing or noisy patches whose
+    cross product points away are flipped to face the camera.
+
+    Args:
+        depth: ``(H, W)`` z-depth, ``<= 0`` where unknown.
+        K: ``(3, 3)`` intrinsics.
+
+    Returns:
+        ``(H, W, 3)`` normals (OpenCV axes: a wall facing the camera is ``(0, 0, -1)``).
+
+    Example:
+        >>> K = torch.tensor([[50.0, 0, 15.5], [0, 50, 11.5], [0, 0, 1]])
+        >>> depth_normals(torch.full((24, 32), 3.0), K)[5, 7].tolist()
+        [0.0, 0.0, -1.0]
+    """
+    h, w = depth.shape
+    rays = unproject(
+        pixel_grid(h, w, depth.dtype, depth.device), torch.ones_like(depth).reshape(-1), K
+    )
+    rays = rays.reshape(h, w, 3)
+    X = rays * depth[..., None]
+    valid = depth > 0
+
+    def tangent(dim: int) -> tuple[Tensor, Tensor]:
+        n = X.shape[dim]
+        nxt_X, prv_X = torch.zeros_like(X), torch.zeros_like(X)
+        nxt_v, prv_v = torch.zeros_like(valid), torch.zeros_like(valid)
+        nxt_X.narrow(dim, 0, n - 1).copy_(X.narrow(dim, 1, n - 1))
+        prv_X.narrow(dim, 1, n - 1).copy_(X.narrow(dim, 0, n - 1))
+        nxt_v.narrow(dim, 0, n - 1).copy_(valid.narrow(dim, 1, n - 1))
+        prv_v.narrow(dim, 1, n - 1).copy_(valid.narrow(dim, 0, n - 1))
+        fwd_ok, bwd_ok = (valid & nxt_v)[..., None], (valid & prv_v)[..., None]
+        fwd, bwd = nxt_X - X, X - prv_X
+        zero = torch.zeros_like(fwd)
+        tan = torch.where(
+            fwd_ok & bwd_ok,
+            0.5 * (fwd + bwd),
+            torch.where(fwd_ok, fwd, torch.where(bwd_ok, bwd, zero)),
+        )
+        return tan, (fwd_ok | bwd_ok)[..., 0]
+
+    du, ok_u = tangent(1)
+    dv, ok_v = tangent(0)
+    # x right, y down: dv x du points towards the camera for a visible surface.
+    n = torch.linalg.cross(dv, du, dim=-1)
+    norm = n.norm(dim=-1, keepdim=True)
+    ok = ok_u & ok_v & (norm[..., 0] > 0)
+    n = n / torch.where(ok[..., None], norm, torch.ones_like(norm))
+    to_cam = -rays / rays.norm(dim=-1, keepdim=True)
+    n = torch.where(ok[..., None], n, to_cam)
+    flip = (n * to_cam).sum(-1, keepdim=True) < 0
+    return torch.where(flip, -n, n) + 0.0  # + 0.0: no negative zeros

@@ -54,8 +54,8 @@ from tqdm.auto import tqdm
 from gdmvs._version import __version__
 from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor, world_points
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
-from gdmvs.fusion import _camera_normals, iter_fused_clouds
-from gdmvs.geometry import scale_intrinsics
+from gdmvs.fusion import iter_fused_clouds
+from gdmvs.geometry import depth_normals, scale_intrinsics
 from gdmvs.io import (
     PlyWriter,
     Scene,
@@ -667,7 +667,7 @@ def write_colmap_workspace(
         name = scene.names[v]
         write_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", depth)
         d64 = torch.from_numpy(depth.astype(np.float64))
-        n_cam = _camera_normals(d64, torch.from_numpy(np.array(scene.K[v], np.float64)))
+        n_cam = depth_normals(d64, torch.from_numpy(np.array(scene.K[v], np.float64)))
         normals = torch.where(d64[..., None] > 0, n_cam, 0.0).numpy()
         write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
         dest = ws / "images" / name

@@ -1,0 +1,991 @@
+"""Range-free, full-resolution PatchMatch refinement seeded by the network.
+
+Multi-view PatchMatch on per-pixel planes (depth and normal), in the family of
+Gipuma (Galliani et al., ICCV 2015), ACMM (Xu and Tao, CVPR 2019) and COLMAP's
+``patch_match_stereo`` (Schönberger et al., ECCV 2016), written in plain,
+vectorised torch: red-black (checkerboard) updates batched over pixels, on the
+CPU and CUDA alike. docs/design.md ("The PatchMatch refinement") has the
+algorithm, the reasons behind each default and the measured effect of each
+part.
+
+Range-free: nothing here takes a depth bound. Random hypotheses are drawn on
+each pixel's visible epipolar segment (from the cameras alone, as the
+network's initialisation is), perturbations are measured in pixels along the
+epipolar line, the prior in relative (log) depth, so scaling every
+translation by ``s`` scales the depth by ``s``.
+
+Conventions: one scene at a time; view 0 is the reference; ``K`` in pixels
+with integer coordinates at pixel centres; poses world-to-camera (OpenCV
+axes). Normals are unit vectors in the reference camera's frame, facing the
+camera (``n . ray < 0``), as COLMAP's normal maps are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from gdmvs import geometry as G
+from gdmvs.errors import InputError
+
+__all__ = [
+    "PatchMatchConfig",
+    "PatchMatchResult",
+    "occluded_in_all",
+    "patchmatch_refine",
+    "plane_depth_at",
+]
+
+# How far (pixels along the epipolar line) the visible segment's ends stay
+# from the epipole and the vanishing point, so that its inverse depths are
+# finite and positive.
+_SEGMENT_EDGE_PX = 0.5
+# A plane is usable at a pixel when it faces the camera by more than this
+# cosine (about 84 degrees from the viewing ray at most).
+_MIN_FACING = 0.1
+# Cost of a source that does not see a hypothesis (worse than any 1 - NCC).
+_UNSEEN_COST = 2.0
+_COLOUR = bool(int(__import__("os").environ.get("COLOUR", 0)))
+# The smallest side a pyramid level may have.
+_MIN_LEVEL_SIZE = 16
+
+
+@dataclass(frozen=True)
+class PatchMatchConfig:
+    """Settings of :func:`patchmatch_refine` (defaults: docs/design.md).
+
+    Attributes:
+        iters: red-black iterations (each updates every pixel once) per
+            level of a pyramid, from the coarsest to the input's resolution;
+            each level halves the resolution of the next, ``(3, 1)``: three at
+            half resolution, then one at full.
+        window_radius: half-size of the matching window, pixels.
+        window_step: distance between window samples (2: every other pixel).
+        sigma_color: bilateral weight's intensity scale (grey levels in
+            [0, 1]); 0 weights every sample of the window equally.
+        sigma_space: bilateral weight's spatial scale, pixels.
+        view_selection: how the sources' costs are combined: ``"weighted"``,
+            per-pixel view weights shared by all the candidates of an
+            iteration (soft ACMM-style selection), or ``"topk"``, the mean of
+            each hypothesis's ``top_k`` best sources.
+        view_sigma: ``"weighted"``: cost scale of the view weights.
+        top_k: ``"topk"``: sources kept per pixel and hypothesis.
+        prior_weight: weight of the network prior, ``w c min(|log(d/d0)| /
+            prior_scale, 1)`` with ``c`` the network's confidence.
+        prior_scale: relative depth error at which the prior saturates.
+        perturb_px: first perturbation radius, pixels along the epipolar
+            line of the source where the match moves fastest; halves every
+            iteration.
+        perturb_normal: first normal perturbation, radians; halves every
+            iteration.
+        random_per_iter: random hypotheses drawn on the visible epipolar
+            segment per pixel and iteration.
+        min_texture: reference windows whose intensity standard deviation is
+            below this are not matched (the prior decides there).
+        chunk_pixels: pixels evaluated at once; bounds the memory.
+        seed: seed of the random hypotheses (the result is deterministic).
+
+    Example:
+        >>> cfg = PatchMatchConfig()
+        >>> cfg.window_samples
+        25
+        >>> PatchMatchConfig(top_k=0)
+        Traceback (most recent call last):
+        ...
+        gdmvs.errors.InputError: PatchMatchConfig.top_k: expected an int >= 1, got 0
+    """
+
+    iters: tuple[int, ...] = (3, 1)
+    window_radius: int = 4
+    window_step: int = 2
+    sigma_color: float = 0.1
+    sigma_space: float = 4.0
+    view_selection: str = "weighted"
+    view_sigma: float = 0.3
+    top_k: int = 2
+    prior_weight: float = 0.1
+    prior_scale: float = 0.1
+    perturb_px: float = 2.0
+    perturb_normal: float = 0.3
+    random_per_iter: int = 1
+    min_texture: float = 2e-3
+    texture_scale: float = 0.0
+    fill_occluded: bool = True
+    occlusion_tol: float = 0.02
+    chunk_pixels: int = 1 << 16
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if (
+            not isinstance(self.iters, tuple)
+            or not self.iters
+            or not all(
+                isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in self.iters
+            )
+        ):
+            raise InputError(
+                "PatchMatchConfig.iters", "a non-empty tuple of ints >= 0", repr(self.iters)
+            )
+        ints = {
+            "window_radius": 1,
+            "window_step": 1,
+            "top_k": 1,
+            "random_per_iter": 0,
+            "chunk_pixels": 1,
+            "seed": 0,
+        }
+        for name, low in ints.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < low:
+                raise InputError(f"PatchMatchConfig.{name}", f"an int >= {low}", repr(v))
+        for name in (
+            "sigma_color",
+            "prior_weight",
+            "perturb_px",
+            "perturb_normal",
+            "min_texture",
+            "texture_scale",
+        ):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or not v >= 0 or not math.isfinite(v):
+                raise InputError(f"PatchMatchConfig.{name}", "a finite number >= 0", repr(v))
+        if self.view_selection not in ("weighted", "topk"):
+            raise InputError(
+                "PatchMatchConfig.view_selection", "'weighted' or 'topk'", repr(self.view_selection)
+            )
+        for name in ("sigma_space", "prior_scale", "view_sigma"):
+            v = getattr(self, name)
+            if not isinstance(v, int | float) or not v > 0 or not math.isfinite(v):
+                raise InputError(f"PatchMatchConfig.{name}", "a finite number > 0", repr(v))
+
+    @property
+    def window_samples(self) -> int:
+        """Samples in the matching window."""
+        return len(range(-self.window_radius, self.window_radius + 1, self.window_step)) ** 2
+
+    def replace(self, **changes: object) -> PatchMatchConfig:
+        """A copy with some fields changed (configs are never mutated)."""
+        return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
+
+
+class PatchMatchResult(NamedTuple):
+    """What :func:`patchmatch_refine` returns, at the input resolution.
+
+    Attributes:
+        depth: ``(H, W)`` refined z-depth, in the unit of the poses.
+        normals: ``(H, W, 3)`` unit normals in the reference camera's frame,
+            facing the camera.
+        cost: ``(H, W)`` the photometric cost ``1 - NCC`` averaged over the
+            best sources, in [0, 2]; ``1`` where the window has no texture.
+        matched: ``(H, W)`` bool, the window had texture and some source saw
+            the final plane unoccluded: the depth there is the photometric match.
+        hidden: ``(H, W)`` bool, no source sees the pixel's point (outside
+            every source image, behind it, or occluded by a nearer reference
+            pixel, :func:`occluded_in_all`); with ``fill_occluded`` its depth
+            was filled in from the surface behind.
+    """
+
+    depth: Tensor
+    normals: Tensor
+    cost: Tensor
+    matched: Tensor
+    hidden: Tensor
+
+
+def plane_depth_at(inv_depth: Tensor, normal: Tensor, ray_from: Tensor, ray_to: Tensor) -> Tensor:
+    """Inverse depth at another pixel of the plane through a pixel's point.
+
+    The plane through ``X = ray_from / inv_depth`` with normal ``normal`` meets
+    the ray ``ray_to`` (both rays ``K^-1 [u, v, 1]``) at inverse depth
+    ``inv_depth (n . ray_to) / (n . ray_from)``.
+
+    Args:
+        inv_depth: ``(*)`` inverse z-depth at the first pixel.
+        normal: ``(*, 3)`` plane normals.
+        ray_from: ``(*, 3)`` the first pixel's ray.
+        ray_to: ``(*, 3)`` the second pixel's ray.
+
+    Returns:
+        ``(*)`` inverse depth at the second pixel; ``<= 0`` (or not finite) where
+        the plane does not meet that ray in front of the camera.
+
+    Example:
+        >>> n = torch.tensor([0.0, 0.0, -1.0])  # fronto-parallel
+        >>> ray, other = torch.tensor([0.0, 0, 1]), torch.tensor([0.3, 0, 1])
+        >>> plane_depth_at(torch.tensor(0.5), n, ray, other)
+        tensor(0.5000)
+    """
+    num = (normal * ray_to).sum(-1)
+    den = (normal * ray_from).sum(-1)
+    return inv_depth * num / den
+
+
+class _Scene(NamedTuple):
+    """Per-level precomputation of :func:`patchmatch_refine` (a plain object, never stored).
+
+    Pixels are held in checkerboard order: every pixel of colour 0 (``u + v``
+    even), then every pixel of colour 1, so that each half of a red-black
+    update and each chunk of it is a contiguous slice. ``order[i]`` is the
+    raster index of position ``i``, ``pos`` the inverse. ``N = H W`` pixels,
+    ``n`` window samples, ``S`` sources. Source positions are homogeneous in
+    grid units (``[-1, 1]`` across the image), as ``grid_sample`` reads them.
+    """
+
+    size: tuple[int, int]
+    order: Tensor  # (N,) raster index of each position
+    pos: Tensor  # (N,) position of each raster index
+    half: int  # positions [0, half) are colour 0
+    uv: Tensor  # (N, 2) integer pixel coordinates
+    ref_centered: Tensor  # (N, n) w (I - mu) / sigma, zero where untextured
+    ref_weights: Tensor  # (N, n) window weights summing to 1; (1, n) when shared
+    trust: Tensor  # (N,) in [0, 1], weight of the photometric cost (0: no texture)
+    rays: Tensor  # (N, 3) K_ref^-1 [u, v, 1]
+    ray_norms: Tensor  # (N,) their lengths
+    k_inv_cols: Tensor  # (3, 2) the first two columns of K_ref^-1
+    window: Tensor  # (3, n) [1, du, dv] of each window sample
+    base: Tensor  # (S, N, 3) K_s R_s K_ref^-1 [u, v, 1], grid units
+    step: Tensor  # (S, 2, 3) K_s R_s K_ref^-1 [1, 0, 0] and [0, 1, 0], grid units
+    epipole: Tensor  # (S, 3) K_s t_s, grid units
+    px_per_grid: Tensor  # (2,) ((W - 1) / 2, (H - 1) / 2)
+    sources: Tensor  # (S, 1, H, W) grey source images
+    inv_lo: Tensor  # (N,) smallest inverse depth seen by some source
+    inv_hi: Tensor  # (N,) largest
+    prior_inv: Tensor  # (N,) the network's inverse depth
+    prior_conf: Tensor  # (N,) the network's confidence
+
+
+Pixels = slice | Tensor
+"""A set of positions: a contiguous slice, or an index tensor."""
+
+
+def _grey(images: Tensor) -> Tensor:
+    """``(V, 3, H, W)`` RGB in [0, 1] -> ``(V, 1, H, W)`` luma (ITU-R BT.601, kornia's)."""
+    from kornia.color import rgb_to_grayscale
+
+    if _COLOUR:
+        return images
+    return rgb_to_grayscale(images)
+
+
+def _window_offsets(cfg: PatchMatchConfig, device: torch.device) -> Tensor:
+    """``(n, 2)`` integer ``(du, dv)`` offsets of the sparse window, row-major."""
+    r = torch.arange(-cfg.window_radius, cfg.window_radius + 1, cfg.window_step, device=device)
+    dv, du = torch.meshgrid(r, r, indexing="ij")
+    return torch.stack([du, dv], dim=-1).reshape(-1, 2)
+
+
+def _reference_windows(
+    ref: Tensor, offsets: Tensor, cfg: PatchMatchConfig
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Window weights and standardised intensities of the reference (raster order).
+
+    Args:
+        ref: ``(H, W)`` grey reference.
+        offsets: ``(n, 2)`` window offsets.
+        cfg: the settings.
+
+    Returns:
+        ``(centered (N, n), weights (N, n) or (1, n), textured (N,))``: the
+        weights are shared by every pixel when ``sigma_color`` is 0.
+    """
+    C, H, W = ref.shape
+    r = cfg.window_radius
+    pad = F.pad(ref[None], (r, r, r, r), mode="replicate")[0]
+    vals = torch.stack(
+        [pad[:, r + dv : r + dv + H, r + du : r + du + W] for du, dv in offsets.tolist()], -1
+    )
+    vals = vals.reshape(C, H * W, len(offsets)).transpose(0, 1)  # (N, C, n)
+    logw = (-(offsets.to(ref.dtype) ** 2).sum(-1) / (2 * cfg.sigma_space**2))[None]
+    if cfg.sigma_color > 0:
+        diff = (vals - ref.reshape(C, -1).T[..., None]).square().mean(1)
+        logw = logw - diff / (2 * cfg.sigma_color**2)
+    w = torch.softmax(logw, dim=-1)  # (N, n) or (1, n)
+    mu = (w[:, None] * vals).sum(-1, keepdim=True)
+    sigma = (w[:, None] * (vals - mu) ** 2).sum(-1).clamp_min(0).sqrt()  # (N, C)
+    ok = sigma >= max(cfg.min_texture, 1e-6)
+    textured = ok.any(-1)
+    centered = torch.where(
+        ok[..., None],
+        w[:, None] * (vals - mu) / sigma.clamp_min(1e-6)[..., None],
+        torch.zeros_like(vals),
+    )
+    # Each channel's NCC counts by its share of the textured channels.
+    centered = centered / ok.sum(-1).clamp_min(1)[:, None, None]
+    strength = sigma.square().mean(-1)
+    trust = (
+        strength / (strength + cfg.texture_scale**2) if cfg.texture_scale > 0 else textured.float()
+    )
+    return centered, w, torch.where(textured, trust, torch.zeros_like(trust))
+
+
+def _visible_inverse_depth(
+    pix: Tensor, K: Tensor, src_T_ref: Tensor, H: int, W: int
+) -> tuple[Tensor, Tensor]:
+    """Union over sources of the inverse depths whose match lies in the source image.
+
+    Each source's segment is the positive-depth part of the epipolar line
+    (kept :data:`_SEGMENT_EDGE_PX` from the epipole and the vanishing point)
+    inside its image; it is mapped to inverse depth by eq. 3-4. No depth
+    bound is involved.
+
+    Args:
+        pix: ``(N, 2)`` reference pixels.
+        K: ``(V, 3, 3)`` intrinsics, reference first.
+        src_T_ref: ``(S, 4, 4)``.
+        H: image height.
+        W: image width.
+
+    Returns:
+        ``(inv_lo (N,), inv_hi (N,))``; both 0 where no source sees the ray.
+    """
+    lines = G.epipolar_lines(pix[None], K[:1], K[1:], src_T_ref, H, W)  # (S, N, ...)
+    lam_in, lam_out = G.clip_line_to_image(lines.origin, lines.direction, H, W)
+    lo = torch.maximum(lines.lam_min + _SEGMENT_EDGE_PX, lam_in)
+    hi = torch.minimum(lines.lam_max - _SEGMENT_EDGE_PX, lam_out)
+    ok = lines.valid & (hi > lo)
+    zero = torch.zeros_like(lo)
+    lo, hi = torch.where(ok, lo, zero), torch.where(ok, hi, zero)
+    d_near = G.depth_from_lam(lo, lines, K[1:])[0]
+    d_far = G.depth_from_lam(hi, lines, K[1:])[0]
+    ok = ok & (d_near > 0) & (d_far > d_near) & torch.isfinite(d_far)
+    inv_near = torch.where(ok, 1.0 / d_near.clamp_min(1e-30), zero)
+    inv_far = torch.where(ok, 1.0 / d_far.clamp_min(1e-30), torch.full_like(lo, math.inf))
+    seen = ok.any(0)
+    inv_hi = inv_near.amax(0)
+    inv_lo = torch.where(seen, inv_far.amin(0), torch.zeros_like(inv_hi))
+    return inv_lo, inv_hi
+
+
+def _prepare(
+    images: Tensor,
+    K: Tensor,
+    src_T_ref: Tensor,
+    prior_depth: Tensor,
+    prior_conf: Tensor,
+    cfg: PatchMatchConfig,
+) -> _Scene:
+    V, _, H, W = images.shape
+    dev = images.device
+    grey = _grey(images)
+    offsets = _window_offsets(cfg, dev)
+    centered, weights, trust = _reference_windows(grey[0], offsets, cfg)
+    pix = G.pixel_grid(H, W, torch.float32, dev)
+    colour = (pix.sum(-1).long() % 2).bool()
+    order = torch.cat([(~colour).nonzero().squeeze(1), colour.nonzero().squeeze(1)])
+    pos = torch.empty_like(order)
+    pos[order] = torch.arange(H * W, device=dev)
+    pix = pix[order]
+    K_inv = torch.linalg.inv(K[0])
+    rays = G._apply(K_inv, G._homogeneous(pix))
+    window = torch.cat([torch.ones_like(offsets[:, :1]), offsets], -1).T.float()
+    to_grid = torch.tensor(
+        [[2.0 / max(W - 1, 1), 0, -1], [0, 2.0 / max(H - 1, 1), -1], [0, 0, 1]], device=dev
+    )
+    M = to_grid @ K[1:] @ src_T_ref[:, :3, :3] @ K_inv  # (S, 3, 3)
+    inv_lo, inv_hi = _visible_inverse_depth(pix, K, src_T_ref, H, W)
+    return _Scene(
+        size=(H, W),
+        order=order,
+        pos=pos,
+        half=int((~colour).sum()),
+        uv=pix.long(),
+        ref_centered=centered[order],
+        ref_weights=weights if weights.shape[0] == 1 else weights[order],
+        trust=trust[order],
+        rays=rays,
+        ray_norms=rays.norm(dim=-1),
+        k_inv_cols=K_inv[:, :2],
+        window=window,
+        base=G._apply(M, G._homogeneous(pix).expand(V - 1, -1, -1)),
+        step=M[:, :, :2].transpose(1, 2),
+        epipole=(to_grid @ K[1:] @ src_T_ref[:, :3, 3:]).squeeze(-1),
+        px_per_grid=torch.tensor([max(W - 1, 1) / 2.0, max(H - 1, 1) / 2.0], device=dev),
+        sources=grey[1:].contiguous(),
+        inv_lo=inv_lo,
+        inv_hi=inv_hi,
+        prior_inv=1.0 / prior_depth.reshape(-1)[order],
+        prior_conf=prior_conf.reshape(-1)[order],
+    )
+
+
+def _source_costs(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor:
+    """``(S, P)`` per-source ``1 - NCC`` of planes at positions ``px`` (one chunk).
+
+    The plane-induced homography of each pixel is affine in the window
+    offset before dehomogenising: with ``i_q = i + c (n . K^-1 [du, dv, 0])``
+    the plane's inverse depth at the sample (``c = i / (n . ray)``), the source
+    position is ``h = (a + i e) + du (m_u + c n_u e) + dv (m_v + c n_v e)``
+    with ``a = M [u, v, 1]``, ``m_u, m_v`` the first two columns of
+    ``M = K_s R K_ref^-1`` and ``e = K_s t``. So the window is one small
+    matrix product per pixel, ``(3, 3) @ (3, n)``, done for the chunk as one
+    ``mm``. A source that sees the window's centre behind it or outside its
+    image costs :data:`_UNSEEN_COST`.
+    """
+    c = inv / (normal * sc.rays[px]).sum(-1)  # (P,)
+    cu = c * (normal @ sc.k_inv_cols[:, 0])
+    cv = c * (normal @ sc.k_inv_cols[:, 1])
+    a = sc.ref_centered[px]  # (P, C, n)
+    shared_w = sc.ref_weights.shape[0] == 1  # no colour term: one window for every pixel
+    w = sc.ref_weights[0] if shared_w else sc.ref_weights[px]
+    P, _, n = a.shape
+    out = []
+    for s in range(sc.base.shape[0]):
+        e = sc.epipole[s]
+        col0 = torch.addcmul(sc.base[s, px], inv[:, None], e)
+        colu = torch.addcmul(sc.step[s, 0], cu[:, None], e)
+        colv = torch.addcmul(sc.step[s, 1], cv[:, None], e)
+        hom = torch.stack([col0, colu, colv], dim=-1)  # (P, 3, 3)
+        h = (hom.reshape(P * 3, 3) @ sc.window).reshape(P, 3, n)
+        grid = (h[:, :2] * h[:, 2:].reciprocal()).transpose(1, 2)  # (P, n, 2)
+        vals = _sample(sc.sources[s : s + 1], grid)
+        if shared_w:
+            mean = vals @ w
+            var = (vals * vals) @ w - mean * mean
+        else:
+            wv = w[:, None] * vals
+            mean = wv.sum(-1)
+            var = (wv * vals).sum(-1) - mean * mean
+        cov = (a * vals).sum(-1)  # (P, C)
+        ncc = torch.where(var > 1e-10, cov / var.clamp_min(1e-10).sqrt(), torch.zeros_like(cov))
+        ncc = ncc.sum(-1)
+        inside = (col0[:, 2] > 0) & (col0[:, :2].abs() <= col0[:, 2:]).all(-1)
+        out.append(torch.where(inside, 1.0 - ncc.clamp(-1, 1), torch.full_like(ncc, _UNSEEN_COST)))
+    return torch.stack(out)
+
+
+def _sample(image: Tensor, grid: Tensor) -> Tensor:
+    """Bilinear samples ``(P, n)`` of a ``(1, 1, H, W)`` image at grid positions ``(P, n, 2)``.
+
+    ``grid_sample`` parallelises over its batch only, so the pixels are split
+    into one batch item per thread (1.7x faster on 2 cores), the remainder
+    read apart.
+    """
+    P, n, _ = grid.shape
+    C = image.shape[1]
+    split = max(1, min(torch.get_num_threads(), P))
+    bulk = P - P % split
+    parts = []
+    for g, b in ((grid[:bulk], split), (grid[bulk:], 1)):
+        if len(g):
+            parts.append(
+                F.grid_sample(
+                    image.expand(b, -1, -1, -1),
+                    g.reshape(b, -1, n, 2),
+                    mode="bilinear",
+                    padding_mode="border",
+                    align_corners=True,
+                )
+                .transpose(0, 1)
+                .reshape(C, -1, n)
+                .transpose(0, 1)
+            )
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+def _aggregate(costs: Tensor, k: int) -> Tensor:
+    """Mean of the ``k`` best source costs ``(S, P) -> (P,)``; symmetric in the sources."""
+    if costs.shape[0] == 1:
+        return costs[0]
+    if costs.shape[0] > k:
+        costs = torch.topk(costs, k, dim=0, largest=False, sorted=True).values
+    else:
+        costs = torch.sort(costs, dim=0).values
+    return costs.mean(0)
+
+
+def _view_weights(best: Tensor, sigma: float) -> Tensor:
+    """``(S, P)`` soft view selection from each source's best cost over the candidates.
+
+    A source in which some candidate plane matches well is likely to see the
+    pixel; one where none does is likely occluded (ACMM's reasoning, made
+    soft): ``w_s ~ exp(-best_s^2 / (2 sigma^2))``, normalised over the sources.
+    Every candidate of the pixel is then scored with the same weights, so a
+    plane is never preferred for being visible in fewer sources.
+    """
+    return torch.softmax(-best.square() / (2 * sigma**2), dim=0)
+
+
+def _prior_cost(sc: _Scene, px: Pixels, inv: Tensor, cfg: PatchMatchConfig) -> Tensor:
+    """``(P,)`` ``w c huber(log(d / d_net), prior_scale)``: scale-free, so it needs no depth unit.
+
+    Quadratic within ``prior_scale`` of the network's depth, so it barely moves
+    a well-matched optimum near the seed; linear beyond, so a photometric
+    match can still correct a large error of the network.
+    """
+    if cfg.prior_weight == 0:
+        return torch.zeros_like(inv)
+    x = (sc.prior_inv[px] / inv).log().abs()
+    tau = cfg.prior_scale
+    huber = torch.where(x < tau, 0.5 * x * x / tau, x - 0.5 * tau)
+    return cfg.prior_weight * sc.prior_conf[px] * huber
+
+
+def _px_per_inverse_depth(sc: _Scene, px: Pixels, inv: Tensor) -> Tensor:
+    """``(P,)`` how fast the match moves with inverse depth, pixels per unit, fastest source.
+
+    With ``x(i) = (a + i e) / (a_z + i e_z)`` the match at inverse depth ``i``,
+    ``dx/di = (e a_z - a e_z) / (a_z + i e_z)^2``; the largest over the sources
+    that see the point converts a perturbation in pixels to inverse depth.
+    """
+    a = sc.base[:, px]  # (S, P, 3)
+    e = sc.epipole[:, None]  # (S, 1, 3)
+    z = a[..., 2] + inv * e[..., 2]
+    d = (e[..., :2] * a[..., 2:] - a[..., :2] * e[..., 2:]) / z.square().clamp_min(1e-30)[..., None]
+    rate = torch.where(z > 0, (d * sc.px_per_grid).norm(dim=-1), torch.zeros_like(z))
+    return rate.amax(0).clamp_min(1e-12)
+
+
+def _random_normals(ray: Tensor, gen: torch.Generator) -> Tensor:
+    """``(P, 3)`` unit normals uniform over the hemisphere facing each ray."""
+    n = F.normalize(torch.randn(ray.shape, generator=gen, device=ray.device), dim=-1)
+    return torch.where((n * ray).sum(-1, True) > 0, -n, n)
+
+
+def _perturb_normals(normal: Tensor, angle: float, gen: torch.Generator) -> Tensor:
+    """``(P, 3)`` normals moved by a random vector of about ``angle`` radians."""
+    noise = torch.randn(normal.shape, generator=gen, device=normal.device)
+    return F.normalize(normal + angle * noise, dim=-1)
+
+
+def _uniform(n: int, gen: torch.Generator, device: torch.device) -> Tensor:
+    return torch.rand(n, generator=gen, device=device)
+
+
+def _usable(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor:
+    """``(P,)`` the plane is in front of the camera at the pixel and faces it."""
+    facing = -(normal * sc.rays[px]).sum(-1) > _MIN_FACING * sc.ray_norms[px]
+    return torch.isfinite(inv) & (inv > 0) & facing
+
+
+def _chunks(px: slice, size: int) -> list[tuple[slice, slice]]:
+    """``(absolute, relative)`` sub-slices of ``px`` of at most ``size`` positions."""
+    start, stop = px.start, px.stop
+    return [
+        (slice(i, min(i + size, stop)), slice(i - start, min(i + size, stop) - start))
+        for i in range(start, stop, size)
+    ]
+
+
+class _State:
+    """The planes being refined at one level (local to one call of :func:`patchmatch_refine`).
+
+    ``weights`` are the per-pixel view weights of the current iteration
+    (``view_selection="weighted"``): every candidate a pixel is offered is
+    scored with them, and ``cost`` is the current plane's cost under them.
+    """
+
+    def __init__(
+        self, sc: _Scene, seeds: list[tuple[Tensor, Tensor]], cfg: PatchMatchConfig
+    ) -> None:
+        self.sc, self.cfg = sc, cfg
+        N, S = len(sc.order), sc.base.shape[0]
+        dev = sc.rays.device
+        self.inv = torch.empty(N, device=dev)
+        self.normal = torch.empty(N, 3, device=dev)
+        self.weights = torch.full((S, N), 1.0 / S, device=dev)
+        self.photo = torch.empty(N, device=dev)
+        self.cost = torch.empty(N, device=dev)
+        self.select(slice(0, N), seeds)
+
+    def _score(
+        self, px: Pixels, per_source: Tensor, weights: Tensor, inv: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Photometric and total cost of ``(S, P)`` per-source costs."""
+        if self.cfg.view_selection == "topk":
+            photo = _aggregate(per_source, self.cfg.top_k)
+        else:
+            photo = (per_source * weights).sum(0)
+        trust = self.sc.trust[px]
+        photo = torch.where(trust > 0, photo, torch.ones_like(photo))
+        return photo, trust * photo + _prior_cost(self.sc, px, inv, self.cfg)
+
+    def select(self, px: slice, candidates: list[tuple[Tensor, Tensor]]) -> None:
+        """Score each pixel's candidate planes together and keep the best; renew the view weights.
+
+        Each candidate is ``(inv (P,), normal (P, 3))`` over the positions
+        ``px``; unusable ones (behind the camera, not facing it) are never kept.
+        """
+        cfg, sc = self.cfg, self.sc
+        for p, j in _chunks(px, cfg.chunk_pixels):
+            per = torch.stack([_source_costs(sc, p, inv[j], nrm[j]) for inv, nrm in candidates])
+            usable = torch.stack([_usable(sc, p, inv[j], nrm[j]) for inv, nrm in candidates])
+            per = torch.where(usable[:, None], per, torch.full_like(per, _UNSEEN_COST))
+            weights = _view_weights(per.amin(0), cfg.view_sigma)
+            self.weights[:, p] = weights
+            scored = [
+                self._score(p, per[c], weights, inv[j]) for c, (inv, _) in enumerate(candidates)
+            ]
+            best_cost = torch.full_like(per[0, 0], math.inf)
+            best_photo = torch.empty_like(best_cost)
+            best_inv = torch.empty_like(best_cost)
+            best_normal = torch.empty_like(candidates[0][1][j])
+            for c, (inv, nrm) in enumerate(candidates):
+                photo, total = scored[c]
+                better = usable[c] & (total < best_cost)
+                best_cost = torch.where(better, total, best_cost)
+                best_photo = torch.where(better, photo, best_photo)
+                best_inv = torch.where(better, inv[j], best_inv)
+                best_normal = torch.where(better[:, None], nrm[j], best_normal)
+            # A pixel with no usable candidate keeps the first (its current plane).
+            none = torch.isinf(best_cost)
+            if bool(none.any()):
+                best_inv = torch.where(none, candidates[0][0][j], best_inv)
+                best_normal = torch.where(none[:, None], candidates[0][1][j], best_normal)
+                best_photo = torch.where(none, scored[0][0], best_photo)
+                best_cost = torch.where(none, scored[0][1], best_cost)
+            self.inv[p], self.normal[p] = best_inv, best_normal
+            self.photo[p], self.cost[p] = best_photo, best_cost
+
+    def offer(self, px: slice, inv: Tensor, normal: Tensor) -> None:
+        """Keep each candidate plane that costs less than the pixel's current one."""
+        sc = self.sc
+        cur = self.inv[px]
+        same = ((inv - cur).abs() <= 1e-6 * cur) & (normal == self.normal[px]).all(-1)
+        pick = (_usable(sc, px, inv, normal) & ~same).nonzero().squeeze(1)
+        if len(pick) == 0:
+            return
+        p, inv, normal = pick + px.start, inv[pick], normal[pick]
+        photo = torch.empty_like(inv)
+        cost = torch.empty_like(inv)
+        for i in range(0, len(p), self.cfg.chunk_pixels):
+            j = slice(i, i + self.cfg.chunk_pixels)
+            per = _source_costs(sc, p[j], inv[j], normal[j])
+            photo[j], cost[j] = self._score(p[j], per, self.weights[:, p[j]], inv[j])
+        better = cost < self.cost[p]
+        p = p[better]
+        self.inv[p], self.normal[p] = inv[better], normal[better]
+        self.photo[p], self.cost[p] = photo[better], cost[better]
+
+    def raster(self, x: Tensor) -> Tensor:
+        """A per-position tensor ``(N, ...)`` back in raster order ``(H, W, ...)``."""
+        out = torch.empty_like(x)
+        out[self.sc.order] = x
+        return out.reshape(*self.sc.size, *x.shape[1:])
+
+
+# Propagation: the neighbours whose planes each pixel tries, (du, dv); all of
+# the other colour of the checkerboard (odd |du| + |dv|), near and far as in
+# Gipuma, so a good plane crosses a weakly textured region in a few iterations.
+_NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-5, 0), (5, 0), (0, -5), (0, 5))
+
+
+def _neighbour(sc: _Scene, px: slice, du: int, dv: int) -> Tensor:
+    """Positions of the pixels ``(du, dv)`` away from ``px`` (clamped to the image)."""
+    H, W = sc.size
+    uv = sc.uv[px]
+    u = (uv[:, 0] + du).clamp(0, W - 1)
+    v = (uv[:, 1] + dv).clamp(0, H - 1)
+    return sc.pos[v * W + u]
+
+
+def _iterate(state: _State, iters: int, cfg: PatchMatchConfig, gen: torch.Generator) -> None:
+    """Red-black PatchMatch: propagation, then perturbations and random planes, per half."""
+    sc = state.sc
+    N = len(sc.order)
+    dev = sc.rays.device
+    halves = [slice(0, sc.half), slice(sc.half, N)]
+    for it in range(iters):
+        radius_px = cfg.perturb_px * 0.5**it
+        angle = cfg.perturb_normal * 0.5**it
+        for px in halves:
+            P = px.stop - px.start
+            candidates = [(state.inv[px], state.normal[px])]
+            for du, dv in _NEIGHBOURS:
+                j = _neighbour(sc, px, du, dv)
+                cand = plane_depth_at(state.inv[j], state.normal[j], sc.rays[j], sc.rays[px])
+                candidates.append((cand, state.normal[j]))
+            state.select(px, candidates)
+            if radius_px > 0:
+                rate = _px_per_inverse_depth(sc, px, state.inv[px])
+                shift = (2 * _uniform(P, gen, dev) - 1) * radius_px / rate
+                state.offer(px, state.inv[px] + shift, state.normal[px])
+            if angle > 0:
+                state.offer(px, state.inv[px], _perturb_normals(state.normal[px], angle, gen))
+            if radius_px > 0 and angle > 0:
+                rate = _px_per_inverse_depth(sc, px, state.inv[px])
+                shift = (2 * _uniform(P, gen, dev) - 1) * radius_px / rate
+                state.offer(
+                    px, state.inv[px] + shift, _perturb_normals(state.normal[px], angle, gen)
+                )
+            for _ in range(cfg.random_per_iter):
+                lo, hi = sc.inv_lo[px], sc.inv_hi[px]
+                inv = lo + _uniform(P, gen, dev) * (hi - lo)
+                state.offer(px, inv, _random_normals(sc.rays[px], gen))
+
+
+def patchmatch_refine(
+    images: Tensor,
+    K: Tensor,
+    poses: Tensor,
+    depth: Tensor,
+    confidence: Tensor | None = None,
+    config: PatchMatchConfig | None = None,
+) -> PatchMatchResult:
+    """Refine a reference depth map by multi-view PatchMatch, seeded by it.
+
+    Args:
+        images: ``(V, 3, H, W)`` float in [0, 1], view 0 the reference.
+        K: ``(V, 3, 3)`` intrinsics in pixels.
+        poses: ``(V, 4, 4)`` world-to-camera poses.
+        depth: ``(H, W)`` the seed, positive z-depth (e.g. the network's).
+        confidence: ``(H, W)`` in [0, 1], how much the seed is trusted (the
+            prior's weight per pixel); default 1 everywhere.
+        config: the settings; default :class:`PatchMatchConfig()`.
+
+    Returns:
+        :class:`PatchMatchResult`.
+
+    Raises:
+        InputError: bad shapes or values, naming the argument.
+
+    Example:
+        >>> from gdmvs.data.synthetic import render_scene
+        >>> s = render_scene(0, 48, 64, num_views=3)
+        >>> res = patchmatch_refine(s.images, s.K, s.poses, s.depths[0] * 1.1,
+        ...                         config=PatchMatchConfig(iters=(1, 1)))
+        >>> tuple(res.depth.shape), tuple(res.normals.shape)
+        ((48, 64), (48, 64, 3))
+    """
+    cfg = config or PatchMatchConfig()
+    if not isinstance(cfg, PatchMatchConfig):
+        raise InputError("config", "a PatchMatchConfig", type(cfg).__name__)
+    images, K, poses, depth, confidence = _check(images, K, poses, depth, confidence)
+    poses = poses.double()
+    P = poses @ G.inverse_pose(poses[:1])  # reference camera as the world
+    scale = float(G.scene_scale(P[None])[0])
+    src_T_ref = P[1:].clone()
+    src_T_ref[:, :3, 3] /= scale
+    src_T_ref = src_T_ref.float()
+    gen = torch.Generator(device=images.device).manual_seed(cfg.seed)
+    levels = _pyramid(images, K, depth / scale, confidence, len(cfg.iters))
+    state: _State | None = None
+    for (imgs, K_l, seed_l, conf_l), iters in zip(levels, cfg.iters, strict=True):
+        sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg)
+        normal = G.depth_normals(seed_l, K_l[0]).reshape(-1, 3)[sc.order]
+        seeds = [(sc.prior_inv, normal)]
+        if state is not None:
+            seeds.insert(0, _upsample_planes(state, sc))
+        state = _State(sc, seeds, cfg)
+        _iterate(state, iters, cfg, gen)
+    assert state is not None
+    matched = state.raster((state.sc.trust > 0) & (state.photo < _UNSEEN_COST))
+    inv = state.raster(state.inv)
+    normal = state.raster(state.normal)
+    hidden = occluded_in_all(scale / inv, K, P.float(), cfg.occlusion_tol, occluders=matched)
+    if cfg.fill_occluded:
+        inv, normal = _fill_from_background(inv, normal, ~hidden, K, P.float())
+    return PatchMatchResult(
+        depth=scale / inv,
+        normals=normal,
+        cost=state.raster(state.photo),
+        matched=matched & ~hidden,
+        hidden=hidden,
+    )
+
+
+def occluded_in_all(
+    depth: Tensor, K: Tensor, poses: Tensor, tol: float = 0.02, occluders: Tensor | None = None
+) -> Tensor:
+    """Pixels whose point no source can see, by the reference depth itself (a z-buffer test).
+
+    Each pixel's point is projected into every source; a source misses it when
+    it lands outside the image or behind the camera, or when another reference
+    pixel lands on the same source pixel more than ``tol`` (relative source
+    depth) nearer: the uniqueness constraint of stereo, in any number of views.
+
+    Args:
+        depth: ``(H, W)`` reference depth.
+        K: ``(V, 3, 3)`` intrinsics, reference first.
+        poses: ``(V, 4, 4)`` world-to-camera poses.
+        tol: relative depth margin of an occluder.
+        occluders: ``(H, W)`` bool, the pixels trusted to occlude others
+            (default all): a wrong depth that is too near must not punch
+            holes in the surfaces behind it.
+
+    Returns:
+        ``(H, W)`` bool, True where every source misses the point.
+
+    Example:
+        >>> K = torch.tensor([[20.0, 0, 7.5], [0, 20, 7.5], [0, 0, 1]]).expand(2, 3, 3)
+        >>> poses = torch.eye(4).repeat(2, 1, 1); poses[1, 0, 3] = -0.5
+        >>> depth = torch.full((16, 16), 2.0); depth[:, 8:] = 1.0  # a step nearer on the right
+
+        Columns 0-2 land left of the source image, 3-7 behind the step, and
+        8-9 (the step's own left edge) left of the image too:
+
+        >>> occluded_in_all(depth, K, poses)[8].int().tolist()
+        [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0]
+    """
+    H, W = depth.shape
+    rel = poses @ G.inverse_pose(poses[:1])
+    pix = G.pixel_grid(H, W, depth.dtype, depth.device)
+    X = G.unproject(pix, depth.reshape(-1), K[0])
+    seen = torch.zeros(H * W, dtype=torch.bool, device=depth.device)
+    for s in range(1, K.shape[0]):
+        Xs = G.transform_points(rel[s], X)
+        z = Xs[:, 2]
+        uv = G.project(Xs, K[s]).round()
+        inside = (
+            (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+        )
+        target = (uv[:, 1].clamp(0, H - 1) * W + uv[:, 0].clamp(0, W - 1)).long()
+        nearest = torch.full((H * W,), math.inf, device=depth.device, dtype=depth.dtype)
+        blocks = inside if occluders is None else inside & occluders.reshape(-1)
+        nearest.scatter_reduce_(0, target[blocks], z[blocks], "amin")
+        seen |= inside & (z <= nearest[target] * (1 + tol))
+    return ~seen.reshape(H, W)
+
+
+def _fill_from_background(
+    inv: Tensor, normal: Tensor, keep: Tensor, K: Tensor, poses: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Fill the pixels outside ``keep`` from the farther of their nearest kept neighbours.
+
+    The two neighbours are searched along the epipolar line through the pixel
+    in the reference image (towards and away from the epipole of the source
+    with the longest baseline: the rows, for a rectified pair), where an
+    occluded region meets its occluder on one side and the surface it hides
+    on the other; the farther one is the hidden surface. Pixels with no kept
+    pixel on the line within the image take the farther of their 3x3
+    neighbours, repeatedly.
+    """
+    H, W = inv.shape
+    if bool(keep.all()) or not bool(keep.any()):
+        return inv, normal
+    rel = poses @ G.inverse_pose(poses[:1])
+    centres = G.camera_centers(rel[1:])  # (S, 3) in the reference frame
+    longest = int(centres.norm(dim=-1).argmax())
+    e = K[0] @ centres[longest]  # the epipole in the reference image, homogeneous
+    todo = (~keep).reshape(-1).nonzero().squeeze(1)
+    pix = G.pixel_grid(H, W, inv.dtype, inv.device)[todo]
+    d = e[:2] - pix * e[2]
+    d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    flat_keep = keep.reshape(-1)
+    best = torch.full((len(todo),), math.inf, device=inv.device, dtype=inv.dtype)
+    src = torch.zeros(len(todo), dtype=torch.long, device=inv.device)
+    for sign in (1.0, -1.0):
+        # March outwards in growing strides of steps, only for the pixels still looking.
+        looking = torch.arange(len(todo), device=inv.device)
+        start = 1
+        while len(looking) and start < max(H, W):
+            stop = min(2 * start + 31, max(H, W))
+            steps = torch.arange(start, stop, device=inv.device, dtype=inv.dtype)
+            q = (pix[looking, None] + sign * steps[None, :, None] * d[looking, None]).round()
+            ok = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
+            idx = (q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)).long()
+            hit = ok & flat_keep[idx]
+            found = hit.any(1)
+            first = hit.float().argmax(1)
+            j = idx[torch.arange(len(looking), device=inv.device), first][found]
+            rows = looking[found]
+            cand = inv.reshape(-1)[j]
+            take = cand < best[rows]
+            best[rows[take]], src[rows[take]] = cand[take], j[take]
+            # Stop where the line has left the image or a kept pixel was found.
+            looking = looking[~found & ok[:, -1]]
+            start = stop
+    inv_out, normal_out = inv.reshape(-1).clone(), normal.reshape(-1, 3).clone()
+    found = torch.isfinite(best)
+    inv_out[todo[found]] = best[found]
+    normal_out[todo[found]] = normal_out[src[found]]
+    done = flat_keep.clone()
+    done[todo[found]] = True
+    inv_out, normal_out = inv_out.reshape(H, W), normal_out.reshape(H, W, 3)
+    done = done.reshape(H, W)
+    while not bool(done.all()):
+        far = torch.where(done, inv_out, math.inf)
+        m, arg = F.max_pool2d(-far[None, None], 3, 1, 1, return_indices=True)
+        m, arg = -m[0, 0], arg[0, 0]
+        new = ~done & torch.isfinite(m)
+        inv_out = torch.where(new, m, inv_out)
+        normal_out = torch.where(
+            new[..., None], normal_out.reshape(-1, 3)[arg.reshape(-1)].reshape(H, W, 3), normal_out
+        )
+        done = done | new
+    return inv_out, normal_out
+
+
+def _pyramid(
+    images: Tensor, K: Tensor, depth: Tensor, confidence: Tensor, levels: int
+) -> list[tuple[Tensor, Tensor, Tensor, Tensor]]:
+    """Images, intrinsics, seed depth and confidence from the coarsest level to the input's.
+
+    Each level halves the one above by 2x2 box averaging (inverse depth for
+    the seed), with intrinsics rescaled by the area convention
+    (``geometry.scale_intrinsics``); an odd last row or column is dropped.
+    """
+    out = [(images, K, depth, confidence)]
+    for _ in range(levels - 1):
+        imgs, Kl, d, c = out[-1]
+        if min(imgs.shape[-2:]) < 2 * _MIN_LEVEL_SIZE:
+            raise InputError(
+                "PatchMatchConfig.iters",
+                f"at most {len(out)} levels for an image of {tuple(images.shape[-2:])}",
+                f"{levels} levels",
+            )
+        inv = F.avg_pool2d((1.0 / d)[None, None], 2)[0, 0]
+        out.append(
+            (
+                F.avg_pool2d(imgs, 2),
+                G.scale_intrinsics(Kl, 0.5),
+                1.0 / inv,
+                F.avg_pool2d(c[None, None], 2)[0, 0],
+            )
+        )
+    return out[::-1]
+
+
+def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
+    """The coarse level's planes at the next level's positions (nearest coarse pixel, exact plane).
+
+    Fine pixel ``u`` lies in coarse pixel ``floor(u / 2)`` (the area convention);
+    the plane is the same in both (same camera), so its inverse depth is
+    re-read along the fine pixel's ray.
+    """
+    h, w = state.sc.size
+    u = fine.uv[:, 0].div(2, rounding_mode="floor").clamp(max=w - 1)
+    v = fine.uv[:, 1].div(2, rounding_mode="floor").clamp(max=h - 1)
+    j = state.sc.pos[v * w + u]
+    inv = plane_depth_at(state.inv[j], state.normal[j], state.sc.rays[j], fine.rays)
+    return inv, state.normal[j]
+
+
+def _check(
+    images: Tensor, K: Tensor, poses: Tensor, depth: Tensor, confidence: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    from gdmvs.errors import check_finite, check_shape
+
+    for name, x in (("images", images), ("K", K), ("poses", poses), ("depth", depth)):
+        if not isinstance(x, Tensor):
+            from gdmvs.errors import InputTypeError
+
+            raise InputTypeError(name, "a torch.Tensor", x)
+    dims = check_shape(images, "images", ("V", 3, "H", "W"))
+    V, H, W = dims["V"], dims["H"], dims["W"]
+    if V < 2:
+        raise InputError("images", "a reference and at least one source (V >= 2)", f"V = {V}")
+    check_shape(K, "K", (V, 3, 3))
+    check_shape(poses, "poses", (V, 4, 4))
+    check_shape(depth, "depth", (H, W))
+    dev = images.device
+    depth = depth.to(dev, torch.float32)
+    check_finite(depth, "depth")
+    if bool((depth <= 0).any()):
+        raise InputError("depth", "positive depth everywhere", f"min {float(depth.min()):.3g}")
+    if confidence is None:
+        confidence = torch.ones_like(depth)
+    else:
+        if not isinstance(confidence, Tensor):
+            from gdmvs.errors import InputTypeError
+
+            raise InputTypeError("confidence", "a torch.Tensor", confidence)
+        check_shape(confidence, "confidence", (H, W))
+        confidence = confidence.to(dev, torch.float32)
+        check_finite(confidence, "confidence")
+    return images.float(), K.to(dev, torch.float32), poses.to(dev), depth, confidence

@@ -1,0 +1,287 @@
+"""The PatchMatch refinement against analytically rendered planes and brute-force oracles."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from gdmvs import estimate_depth
+from gdmvs import geometry as G
+from gdmvs.errors import InputError, InputTypeError
+from gdmvs.patchmatch import (
+    PatchMatchConfig,
+    _prepare,
+    _source_costs,
+    occluded_in_all,
+    patchmatch_refine,
+    plane_depth_at,
+)
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+# Sources around the reference (world = reference camera): baselines of 0.3-0.4
+# at a depth of about 2, so that 0.1% of depth is about 0.02-0.07 pixels.
+OFFSETS = [(0.0, 0.0, 0.0), (-0.4, 0.05, 0.0), (0.3, -0.12, 0.05), (0.1, 0.3, -0.05)]
+
+
+def plane_scene(normal, offset, H=96, W=128, views=3, texture=True, seed=0):
+    """Views of the textured plane ``n . X = offset`` (reference camera frame), rendered exactly.
+
+    Each pixel's ray is intersected with the plane in float64 and the plane's
+    texture (a smooth random colour field over plane coordinates) is read
+    there, so every view agrees on the surface to rounding: an oracle that
+    shares no code with the refinement's homographies.
+
+    Returns:
+        ``(images (V, 3, H, W), K (V, 3, 3), poses (V, 4, 4), depth (H, W))``.
+    """
+    g = torch.Generator().manual_seed(seed)
+    tex = torch.rand(1, 3, 48, 48, generator=g, dtype=torch.float64)
+    tex = F.interpolate(tex, size=(384, 384), mode="bicubic", align_corners=True).clamp(0, 1)
+    if not texture:
+        tex = torch.full_like(tex, 0.5)
+    f = 100.0
+    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
+    K = K.expand(views, 3, 3).clone()
+    poses = torch.eye(4, dtype=torch.float64).repeat(views, 1, 1)
+    for v in range(views):
+        poses[v, :3, 3] = torch.tensor(OFFSETS[v], dtype=torch.float64)
+    n = torch.tensor(normal, dtype=torch.float64)
+    n = n / n.norm()
+    a = torch.linalg.cross(n, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
+    a = a / a.norm()
+    b = torch.linalg.cross(n, a)
+    images = []
+    depth = None
+    for v in range(views):
+        rays = G.unproject(
+            G.pixel_grid(H, W, torch.float64), torch.ones(H * W, dtype=torch.float64), K[v]
+        )
+        R, t = poses[v, :3, :3], poses[v, :3, 3]
+        centre = -R.T @ t
+        dirs = rays @ R  # world directions, unit camera z
+        lam = (offset - n @ centre) / (dirs @ n)
+        X = centre + lam[:, None] * dirs
+        uv = torch.stack([X @ a, X @ b], -1) / 1.5
+        val = F.grid_sample(tex, uv[None, None].clamp(-1, 1), align_corners=True)[0, :, 0]
+        images.append(val.reshape(3, H, W).float())
+        if v == 0:
+            depth = lam.reshape(H, W).float()  # z-depth: the rays have unit z
+    assert depth is not None
+    return torch.stack(images), K.float(), poses.float(), depth
+
+
+def interior(x: torch.Tensor, margin: int = 12) -> torch.Tensor:
+    return x[margin:-margin, margin:-margin]
+
+
+PLANES = {"fronto-parallel": ((0.0, 0.0, -1.0), -2.0), "slanted": ((0.35, -0.25, -1.0), -2.0)}
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("plane", sorted(PLANES))
+def test_textured_plane_recovered_from_a_seed_20_percent_off(plane, device):
+    images, K, poses, gt = plane_scene(*PLANES[plane])
+    cfg = PatchMatchConfig(iters=(3, 3), prior_weight=0.0)
+    res = patchmatch_refine(
+        images.to(device), K.to(device), poses.to(device), (1.2 * gt).to(device), config=cfg
+    )
+    rel = interior((res.depth.cpu() / gt - 1).abs())
+    assert float(rel.median()) < 1e-3
+    assert float((rel < 1e-2).float().mean()) > 0.9
+    # The normals are the plane's (camera frame, facing the camera).
+    n = torch.tensor(PLANES[plane][0])
+    n = n / n.norm()
+    angle = torch.rad2deg(torch.acos((interior(res.normals.cpu()) @ n).clamp(-1, 1)))
+    assert float(angle.median()) < 2.0
+    assert float(interior(res.matched).float().mean()) > 0.95
+
+
+def test_homographies_match_the_renderer():
+    """At the true plane every source sees the same texture: 1 - NCC is ~0 in each."""
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], views=4)
+    cfg = PatchMatchConfig()
+    sc = _prepare(images, K, poses[1:], gt, torch.ones_like(gt), cfg)
+    n = torch.tensor(PLANES["slanted"][0])
+    n = (n / n.norm()).expand(len(sc.order), 3)
+    inv = 1.0 / gt.reshape(-1)[sc.order]
+    costs = _source_costs(sc, slice(0, len(sc.order)), inv, n)  # (S, N)
+    seen = costs < 2
+    assert float(costs[seen].median()) < 0.01
+    # A plane 5% off is clearly worse in every source that sees both.
+    off = _source_costs(sc, slice(0, len(sc.order)), inv / 1.05, n)
+    both = seen & (off < 2)
+    assert float((off[both] > costs[both]).float().mean()) > 0.9
+
+
+def agree(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Share of pixels whose depths agree to 1e-4 relative."""
+    return float(((a / b - 1).abs() < 1e-4).float().mean())
+
+
+def test_scaling_the_translations_scales_the_depth():
+    """Equivariant up to rounding: a pixel whose candidates tie within float32 rounding
+    may take another path, so the test asks for almost every pixel, not all."""
+    images, K, poses, gt = plane_scene(*PLANES["slanted"])
+    cfg = PatchMatchConfig(iters=(2, 1))
+    seed = 1.1 * gt
+    base = patchmatch_refine(images, K, poses, seed, config=cfg).depth
+    for s in (1e-3, 1e3):
+        P = poses.clone()
+        P[:, :3, 3] *= s
+        depth = patchmatch_refine(images, K, P, s * seed, config=cfg).depth
+        assert agree(depth, s * base) > 0.99, s
+        assert float((depth / (s * base) - 1).abs().median()) < 1e-6, s
+
+
+def test_permuting_the_sources_changes_nothing():
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], views=4)
+    cfg = PatchMatchConfig(iters=(2, 1))
+    seed = 0.9 * gt
+    a = patchmatch_refine(images, K, poses, seed, config=cfg)
+    order = [0, 3, 1, 2]
+    b = patchmatch_refine(images[order], K[order], poses[order], seed, config=cfg)
+    assert agree(a.depth, b.depth) > 0.99
+    assert float((a.depth / b.depth - 1).abs().median()) < 1e-6
+
+
+def test_chunked_equals_unchunked():
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=48, W=64)
+    cfg = PatchMatchConfig(iters=(1, 1))
+    whole = patchmatch_refine(images, K, poses, 1.1 * gt, config=cfg)
+    chunked = patchmatch_refine(images, K, poses, 1.1 * gt, config=cfg.replace(chunk_pixels=97))
+    assert torch.allclose(whole.depth, chunked.depth, rtol=1e-6, atol=0)
+    assert torch.allclose(whole.normals, chunked.normals, rtol=0, atol=1e-6)
+    assert torch.equal(whole.matched, chunked.matched)
+
+
+def test_weak_texture_keeps_the_seed():
+    """A textureless plane gives no photometric evidence: the seed stays, exactly."""
+    images, K, poses, gt = plane_scene(*PLANES["fronto-parallel"], texture=False)
+    seed = 1.2 * gt
+    res = patchmatch_refine(images, K, poses, seed, config=PatchMatchConfig(iters=(2, 1)))
+    assert not bool(res.matched.any())
+    assert torch.allclose(res.depth, seed, rtol=1e-6, atol=0)
+    assert bool((res.cost == 1).all())
+
+
+def test_plane_depth_at_matches_ray_plane_intersection():
+    g = torch.Generator().manual_seed(1)
+    n = F.normalize(torch.randn(50, 3, generator=g, dtype=torch.float64), dim=-1)
+    r0 = torch.cat(
+        [
+            torch.rand(50, 2, generator=g, dtype=torch.float64) - 0.5,
+            torch.ones(50, 1, dtype=torch.float64),
+        ],
+        -1,
+    )
+    r1 = torch.cat(
+        [
+            torch.rand(50, 2, generator=g, dtype=torch.float64) - 0.5,
+            torch.ones(50, 1, dtype=torch.float64),
+        ],
+        -1,
+    )
+    inv = torch.rand(50, generator=g, dtype=torch.float64) + 0.2
+    X0 = r0 / inv[:, None]  # the point on the first ray
+    # Brute force: the plane n . X = n . X0 meets ray t r1 at t = (n . X0) / (n . r1); z = t.
+    t = (n * X0).sum(-1) / (n * r1).sum(-1)
+    assert torch.allclose(plane_depth_at(inv, n, r0, r1), 1.0 / t, rtol=1e-12)
+
+
+def test_occlusion_test_matches_brute_force():
+    g = torch.Generator().manual_seed(3)
+    H, W = 12, 16
+    K = torch.tensor([[20.0, 0, 7.5], [0, 20, 5.5], [0, 0, 1]], dtype=torch.float64).expand(3, 3, 3)
+    poses = torch.eye(4, dtype=torch.float64).repeat(3, 1, 1)
+    poses[1, :3, 3] = torch.tensor([-0.6, 0.1, 0.0])
+    poses[2, :3, 3] = torch.tensor([0.5, -0.2, 0.1])
+    depth = 2.0 + torch.rand(H, W, generator=g, dtype=torch.float64)
+    depth[3:8, 4:10] = 1.0  # a box in front
+    got = occluded_in_all(depth, K, poses, tol=0.02)
+    X = G.unproject(G.pixel_grid(H, W, torch.float64), depth.reshape(-1), K[0])
+    seen = torch.zeros(H * W, dtype=torch.bool)
+    for s in (1, 2):
+        Xs = G.transform_points(poses[s], X)
+        uv = G.project(Xs, K[s]).round()
+        for p in range(H * W):
+            u, v, z = float(uv[p, 0]), float(uv[p, 1]), float(Xs[p, 2])
+            if not (z > 0 and 0 <= u <= W - 1 and 0 <= v <= H - 1):
+                continue
+            same = (uv[:, 0] == u) & (uv[:, 1] == v) & (Xs[:, 2] > 0)
+            if z <= float(Xs[same, 2].min()) * 1.02:
+                seen[p] = True
+    assert torch.equal(got, ~seen.reshape(H, W))
+    assert bool(got.any()) and not bool(got.all())
+
+
+def test_bad_inputs_name_the_argument():
+    images, K, poses, gt = plane_scene(*PLANES["fronto-parallel"], H=32, W=40)
+    with pytest.raises(InputError, match="images"):
+        patchmatch_refine(images[:1], K[:1], poses[:1], gt)
+    with pytest.raises(InputError, match="depth"):
+        patchmatch_refine(images, K, poses, gt[:-1])
+    with pytest.raises(InputError, match="depth"):
+        patchmatch_refine(images, K, poses, -gt)
+    with pytest.raises(InputError, match="K"):
+        patchmatch_refine(images, K[:2], poses, gt)
+    with pytest.raises(InputError, match="confidence"):
+        patchmatch_refine(images, K, poses, gt, confidence=gt[None])
+    with pytest.raises(InputTypeError, match="depth"):
+        patchmatch_refine(images, K, poses, gt.numpy())
+    with pytest.raises(InputError, match="config"):
+        patchmatch_refine(images, K, poses, gt, config="fast")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match=r"PatchMatchConfig\.iters"):
+        patchmatch_refine(images, K, poses, gt, config=PatchMatchConfig(iters=(1, 1, 1, 1)))
+    for bad in (
+        {"iters": ()},
+        {"iters": (1, -1)},
+        {"top_k": 0},
+        {"view_selection": "best"},
+        {"prior_scale": 0.0},
+        {"sigma_space": math.inf},
+    ):
+        with pytest.raises(InputError, match="PatchMatchConfig"):
+            PatchMatchConfig(**bad)
+
+
+def test_estimate_depth_refine_none_is_the_networks_output(tiny_eval_net):
+    images, K, poses, _ = plane_scene(*PLANES["slanted"], H=48, W=64)
+    plain = estimate_depth(images[0], images[1:], K, poses, model=tiny_eval_net, refine=None)
+    with torch.inference_mode():
+        out = tiny_eval_net(images[None], K[None], poses[None])
+    assert torch.equal(plain.depth, out.depth[0])
+    assert torch.equal(plain.confidence, out.confidence[0])
+    assert plain.normals is None
+
+
+def test_estimate_depth_refined_result(tiny_eval_net):
+    images, K, poses, _ = plane_scene(*PLANES["slanted"], H=48, W=64)
+    res = estimate_depth(images[0], images[1:], K, poses, model=tiny_eval_net)
+    assert res.normals is not None and tuple(res.normals.shape) == (48, 64, 3)
+    assert torch.allclose(res.normals.norm(dim=-1), torch.ones(48, 64), atol=1e-5)
+    rays = G.unproject(G.pixel_grid(48, 64), torch.ones(48 * 64), K[0]).reshape(48, 64, 3)
+    assert bool(((res.normals * rays).sum(-1) < 0).all())  # facing the camera
+    assert bool(((res.confidence >= 0) & (res.confidence <= 1)).all())
+    assert res.seen is not None and res.seen.dtype == torch.bool
+    # A batch refines each item from the network's depth and confidence for it.
+    batch = (
+        images[0][None].expand(2, -1, -1, -1),
+        images[1:][None].expand(2, -1, -1, -1, -1),
+        K[None].expand(2, -1, -1, -1),
+        poses[None].expand(2, -1, -1, -1),
+    )
+    b = estimate_depth(*batch, model=tiny_eval_net)
+    net = estimate_depth(*batch, model=tiny_eval_net, refine=None)
+    assert tuple(b.depth.shape) == (2, 48, 64) and b.normals is not None
+    for i in range(2):
+        one = patchmatch_refine(images, K, poses, net.depth[i], net.confidence[i])
+        assert torch.equal(b.depth[i], one.depth) and torch.equal(b.normals[i], one.normals)
+    with pytest.raises(InputError, match="refine"):
+        estimate_depth(images[0], images[1:], K, poses, model=tiny_eval_net, refine="sgm")
+    with pytest.raises(InputTypeError, match="patchmatch"):
+        estimate_depth(
+            images[0], images[1:], K, poses, model=tiny_eval_net, patchmatch={"iters": 1}
+        )
