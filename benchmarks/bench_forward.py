@@ -4,6 +4,16 @@
     python benchmarks/bench_forward.py --preset small --repeats 5
     python benchmarks/bench_forward.py --preset small --init search   # the bundled weights' model
     python benchmarks/bench_forward.py --preset small --init search --dtype bfloat16
+    python benchmarks/bench_forward.py --bundled --refine --sizes 256x320 480x640:2 1152x1600
+
+A size may carry its own view count (``480x640:2``). ``--bundled`` times the
+bundled weights instead of a random ``--preset``; ``--refine`` also times the
+PatchMatch refinement (:mod:`gdmvs.patchmatch`, default settings) of the
+network's output, once per configuration after the network's repeats, and
+reports it beside the network's time (``refine_seconds``,
+``refine_over_network``); the peak RSS is then that of the whole call. The
+images are uniform noise, so every pixel is textured: the refinement's worst
+case.
 
 Each configuration runs in a fresh subprocess so that its peak RSS is its own.
 Random weights, eval mode under ``torch.inference_mode()`` (as the API runs
@@ -56,14 +66,18 @@ def run_one(
     repeats: int,
     init: str = "midpoint",
     dtype: str = "float32",
+    bundled: bool = False,
+    refine: bool = False,
 ) -> dict[str, object]:
     from torch.utils.flop_counter import FlopCounterMode
 
     from gdmvs.config import preset
     from gdmvs.model import GDPoseMVS
+    from gdmvs.patchmatch import patchmatch_refine
+    from gdmvs.weights import load_model
 
     torch.manual_seed(0)
-    net = GDPoseMVS(preset(preset_name).replace(init=init)).eval()
+    net = load_model(None) if bundled else GDPoseMVS(preset(preset_name).replace(init=init)).eval()
     images, K, poses = scene(views, H, W)
     times = []
     half = getattr(torch, dtype)
@@ -73,6 +87,12 @@ def run_one(
             t = time.perf_counter()
             net(images, K, poses)
             times.append(time.perf_counter() - t)
+        refine_seconds = None
+        if refine:
+            out = net(images, K, poses)
+            t = time.perf_counter()
+            patchmatch_refine(images[0], K[0], poses[0], out.depth[0], out.confidence[0])
+            refine_seconds = time.perf_counter() - t
         peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         counter = FlopCounterMode(display=False, depth=3)
         with counter:
@@ -84,10 +104,17 @@ def run_one(
         if k != "Global" and k.count(".") <= 2 and (v_sum := sum(v.values())) > 0.01 * flops
     }
     seconds = statistics.median(times)
+    extra = {}
+    if refine_seconds is not None:
+        extra = {
+            "refine_seconds": round(refine_seconds, 3),
+            "refine_over_network": round(refine_seconds / seconds, 2),
+        }
     return {
         "size": f"{H}x{W}",
         "views": views,
         "seconds": round(seconds, 3),
+        **extra,
         "seconds_all": [round(t, 3) for t in times],
         "peak_rss_gb": round(peak_gb, 3),
         "gflop": round(flops / 1e9, 1),
@@ -108,14 +135,21 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--init", default="midpoint", choices=["midpoint", "search"])
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--bundled", action="store_true", help="the bundled weights, not --preset")
+    p.add_argument("--refine", action="store_true", help="also time the PatchMatch refinement")
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one config, print its JSON
     args = p.parse_args()
     if args.one:
         views, H, W = (int(x) for x in args.one.split(","))
-        print(json.dumps(run_one(args.preset, views, H, W, args.repeats, args.init, args.dtype)))
+        row = run_one(
+            args.preset, views, H, W, args.repeats, args.init, args.dtype, args.bundled, args.refine
+        )
+        print(json.dumps(row))
         return
 
     def child(views: int, size: str) -> dict[str, object]:
+        size, _, own_views = size.partition(":")
+        views = int(own_views) if own_views else views
         H, W = (int(x) for x in size.split("x"))
         cmd = [
             sys.executable,
@@ -128,6 +162,8 @@ def main() -> None:
             args.init,
             "--dtype",
             args.dtype,
+            *(["--bundled"] if args.bundled else []),
+            *(["--refine"] if args.refine else []),
             "--one",
             f"{views},{H},{W}",
         ]
@@ -136,13 +172,13 @@ def main() -> None:
 
     peak = matmul_gflops()
     results = [child(args.views, s) for s in args.sizes]
-    more = child(args.scaling_views, args.sizes[0])
+    more = child(args.scaling_views, args.sizes[0].partition(":")[0])
     for r in [*results, more]:
         r["fraction_of_matmul_peak"] = round(float(r["gflops_per_s"]) / peak, 3)  # type: ignore[arg-type]
     by = {r["size"]: r for r in results}
     line = {
         "benchmark": "forward",
-        "preset": args.preset,
+        "preset": "bundled" if args.bundled else args.preset,
         "init": args.init,
         "dtype": args.dtype,
         "iters": [8, 2],

@@ -3,6 +3,7 @@
     python benchmarks/eval_real.py                                 # bundled weights
     python benchmarks/eval_real.py runs/a/checkpoint.safetensors --figure docs/figures/real.png
     python benchmarks/eval_real.py --dtype bfloat16               # the networks in bf16
+    python benchmarks/eval_real.py --refine none                  # the network's output only
 
 The pair is Middlebury 2014 "Motorcycle" as scikit-image ships it
 (``skimage.data.stereo_motorcycle()``: left, right and the left view's
@@ -18,6 +19,11 @@ the ground truth's 741x500 on every pixel with a known disparity: mean
 AbsRel, delta < 1.01 and < 1.05 (fraction of pixels with
 max(d/gt, gt/d) below it), EPE (end-point error of the implied disparity, in
 741-wide pixels) and bad-2 (percent of pixels with disparity error > 2 px).
+
+Each model is scored as the network's own output (the spec as the key) and
+refined by PatchMatch (``SPEC+patchmatch``: ``estimate_depth(refine=
+"patchmatch")``, its default settings); ``--refine`` keeps one. ``seconds``
+is the whole call (network and refinement), after loading the weights.
 
 SGBM gets what gdmvs never needs, a disparity range (0 to 64 px at 640 wide);
 its holes are filled with the nearest valid disparity. Needs the ``bench``
@@ -98,7 +104,9 @@ def run_gdmvs(
     width: int,
     iters: tuple[int, int] | None,
     dtype: torch.dtype = torch.float32,
-) -> np.ndarray:
+    refine: str | None = None,
+) -> tuple[np.ndarray, float]:
+    """The depth at the ground truth's resolution, and the seconds the call took."""
     from gdmvs import DepthPredictor
     from gdmvs.config import preset
     from gdmvs.io.images import resize_with_intrinsics
@@ -113,8 +121,12 @@ def run_gdmvs(
         pred = DepthPredictor(model=GDPoseMVS(preset(spec.split(":", 1)[1])))
     else:
         pred = DepthPredictor(weights=spec)
-    res = pred(left, [right], np.stack([K_l, K_r]), poses(), iters=iters, dtype=dtype)
-    return _resize_inverse(res.depth.double().numpy(), (H, W))
+    t0 = time.perf_counter()
+    res = pred(
+        left, [right], np.stack([K_l, K_r]), poses(), iters=iters, dtype=dtype, refine=refine
+    )
+    seconds = time.perf_counter() - t0
+    return _resize_inverse(res.depth.double().numpy(), (H, W)), seconds
 
 
 def run_sgbm(pair: RealPair, width: int) -> np.ndarray:
@@ -191,6 +203,7 @@ def main() -> None:
     p.add_argument("--no-sgbm", action="store_true", help="skip the OpenCV baseline")
     p.add_argument("--figure", help="write image, ground truth, predictions and errors here")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--refine", default="both", choices=["both", "none", "patchmatch"])
     args = p.parse_args()
     specs = args.models or [str(bundled_weights_path())]
     pair = load_pair()
@@ -202,11 +215,15 @@ def main() -> None:
     }
     rows: dict[str, object] = {}
     preds: dict[str, np.ndarray] = {}
+    refines = {"both": [None, "patchmatch"], "none": [None], "patchmatch": ["patchmatch"]}
+    dtype = getattr(torch, args.dtype)
     for spec in specs:
-        t0 = time.perf_counter()
-        d = run_gdmvs(spec, pair, args.width, iters, getattr(torch, args.dtype))  # type: ignore[arg-type]
-        rows[spec] = {**scores(d, pair), "seconds": round(time.perf_counter() - t0, 2)}
-        preds["gdmvs" if len(specs) == 1 else "/".join(spec.split("/")[-2:])] = d
+        name = "gdmvs" if len(specs) == 1 else "/".join(spec.split("/")[-2:])
+        for refine in refines[args.refine]:
+            d, seconds = run_gdmvs(spec, pair, args.width, iters, dtype, refine)
+            key = spec if refine is None else f"{spec}+{refine}"
+            rows[key] = {**scores(d, pair), "seconds": round(seconds, 2)}
+            preds[name if refine is None else f"{name} + PatchMatch"] = d
     if not args.no_sgbm:
         t0 = time.perf_counter()
         d = run_sgbm(pair, args.width)

@@ -21,6 +21,10 @@ global-search initialisation and the coarse stage's last iteration (1/4),
 each read at the nearest stage pixel (``gdmvs.sampling.stride_nearest``),
 so the final score can be set against the start it had. See
 docs/weights.md ("What limits delta < 1.05").
+
+The same groups and tolerance bins are reported for the PatchMatch
+refinement of the network's output (``"refined"``; ``--no-refine`` skips
+it), whose misses docs/design.md discusses.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from torch import Tensor
 
 from gdmvs import geometry as G
 from gdmvs.data.synthetic import heldout_scenes
+from gdmvs.patchmatch import patchmatch_refine
 from gdmvs.sampling import stride_nearest
 from gdmvs.weights import bundled_weights_path, load_model
 
@@ -138,6 +143,7 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=50)
     p.add_argument("--size", type=int, nargs=2, default=[256, 320], metavar=("H", "W"))
     p.add_argument("--views", type=int, default=5)
+    p.add_argument("--no-refine", action="store_true", help="skip the PatchMatch refinement")
     args = p.parse_args()
     net = load_model(args.model or bundled_weights_path())
     groups = ("interior", "edge", "not_visible")
@@ -151,6 +157,8 @@ def main() -> None:
     n = dict.fromkeys(groups, 0)
     hits = dict.fromkeys(groups, 0)
     ceiling = dict.fromkeys(groups, 0)
+    ref_hits = dict.fromkeys(groups, 0)
+    ref_bin_hits = [0] * len(bins)
     with torch.inference_mode():
         h, w = args.size
         for s in heldout_scenes(args.scenes, h, w, args.views):
@@ -162,10 +170,15 @@ def main() -> None:
             hidden = ~seen.any(dim=0) & ~edge
             masks = {"interior": ~edge & ~hidden, "edge": edge, "not_visible": hidden}
             hit, best = within(depth, gt), within(quarter_res_ceiling(gt), gt)
+            if not args.no_refine:
+                refined = patchmatch_refine(s.images, s.K, s.poses, depth, out.confidence[0])
+                ref_hit = within(refined.depth, gt)
             for g, m in masks.items():
                 n[g] += int(m.sum())
                 hits[g] += int((hit & m).sum())
                 ceiling[g] += int((best & m).sum())
+                if not args.no_refine:
+                    ref_hits[g] += int((ref_hit & m).sum())
             tol = pixel_tolerance(gt, s.K, s.poses, seen)
             inner = masks["interior"]
             tolerances.append(tol[inner])
@@ -173,6 +186,8 @@ def main() -> None:
                 m = inner & (tol >= lo) & (tol < hi)
                 bin_n[i] += int(m.sum())
                 bin_hits[i] += int((hit & m).sum())
+                if not args.no_refine:
+                    ref_bin_hits[i] += int((ref_hit & m).sum())
             for k, d, stride in (
                 ("init_1/16", out.init_depth, 16),
                 ("coarse_1/4", out.coarse_depths[-1], 4),
@@ -184,6 +199,14 @@ def main() -> None:
                     err_n[k][i] += int(m.sum())
                     err_hits[k][i] += int((hit & m).sum())
     total = sum(n.values())
+    refined_row = {
+        "delta_1.05": round(sum(ref_hits.values()) / total, 4),
+        "groups": {g: {"delta_1.05": round(ref_hits[g] / max(n[g], 1), 4)} for g in groups},
+        "interior_by_tolerance_px": {
+            f"{lo:g}-{hi:g}": {"delta_1.05": round(ref_bin_hits[i] / max(bin_n[i], 1), 4)}
+            for i, (lo, hi) in enumerate(bins)
+        },
+    }
     print(
         json.dumps(
             {
@@ -219,6 +242,7 @@ def main() -> None:
                     }
                     for k in stages
                 },
+                "refined": None if args.no_refine else refined_row,
             }
         )
     )

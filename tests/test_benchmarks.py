@@ -37,6 +37,17 @@ def test_bench_forward_reports_time_memory_flops_and_dtype():
     assert out["scaling_views"]["views"] == 3
 
 
+def test_bench_forward_times_the_refinement_beside_the_network():
+    out = _run(
+        "bench_forward.py", "--bundled", "--refine", "--sizes", "64x80:2", "--repeats", "1",
+        "--scaling-views", "3",
+    )  # fmt: skip
+    (row,) = out["results"]
+    assert out["preset"] == "bundled" and row["views"] == 2
+    assert row["refine_seconds"] > 0
+    assert row["refine_over_network"] == round(row["refine_seconds"] / row["seconds"], 2)
+
+
 def test_eval_heldout_takes_iterations_and_dtype():
     base = ["untrained:small", "--scenes", "1", "--size", "64", "80", "--iters", "1", "1"]
     a = _run("eval_heldout.py", *base)
@@ -46,6 +57,12 @@ def test_eval_heldout_takes_iterations_and_dtype():
     assert 0 < ra["abs_rel"] < 10 and 0 <= ra["delta_1.05"] <= 1
     # Half precision changes the networks' arithmetic, not what is measured.
     assert abs(ra["abs_rel"] - rb["abs_rel"]) < 0.1 * ra["abs_rel"]
+    # Both outputs by default: the network's and its PatchMatch refinement.
+    refined = a["models"]["untrained:small+patchmatch"]
+    assert 0 <= refined["delta_1.01"] <= refined["delta_1.05"] <= refined["delta_1.25"] <= 1
+    assert refined["seconds_per_scene"] > ra["seconds_per_scene"]
+    only = _run("eval_heldout.py", *base, "--refine", "none")
+    assert list(only["models"]) == ["untrained:small"]
 
 
 def _load(script: str):
@@ -101,6 +118,10 @@ def test_heldout_breakdown_groups_cover_every_pixel():
     assert (
         abs(sum(b["fraction"] for b in bins) - 1) < 1e-3 and out["interior_tolerance_px_median"] > 0
     )
+    # The refined output, by the same groups: they add up to its own score.
+    refined = out["refined"]
+    total = sum(groups[g]["fraction"] * r["delta_1.05"] for g, r in refined["groups"].items())
+    assert abs(total - refined["delta_1.05"]) < 2e-3
 
 
 def test_heldout_breakdown_stage_errors_add_up_to_the_interior_score():

@@ -20,18 +20,25 @@ from gdmvs.data.synthetic import heldout_scenes
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# What the bundled weights reach (docs/weights.md), and the guards a little under.
-HELDOUT_SCENE0_ABS_REL = 0.15  # held-out scene 0, 256x320, 5 views: 0.136
-REAL_ABS_REL = 0.075  # Middlebury Motorcycle at 640 px wide: 0.0656
+# What the bundled weights reach (docs/weights.md, docs/design.md), and the guards a little under.
+HELDOUT_SCENE0_ABS_REL = 0.15  # held-out scene 0, 256x320, 5 views, network: 0.136
+HELDOUT_SCENE0_REFINED_DELTA = 0.60  # the same, refined: delta < 1.05 of REFINED_SCENE0
+REAL_ABS_REL = 0.075  # Middlebury Motorcycle at 640 px wide, network: 0.0656
+REAL_REFINED = {"abs_rel": 0.065, "bad2_pct": 19.0, "delta_1.01": 0.68}  # refined: REFINED_REAL
 
 
 @pytest.mark.slow
 def test_bundled_weights_on_a_held_out_scene():
     (s,) = heldout_scenes(1, 256, 320, 5)
-    res = DepthPredictor()(s.images[0], s.images[1:], s.K, s.poses)
+    predict = DepthPredictor()
+    res = predict(s.images[0], s.images[1:], s.K, s.poses, refine=None)
     ratio = res.depth / s.depths[0]
     abs_rel = float((ratio - 1).abs().mean())
     assert abs_rel < HELDOUT_SCENE0_ABS_REL, abs_rel
+    refined = predict(s.images[0], s.images[1:], s.K, s.poses)
+    ratio = refined.depth / s.depths[0]
+    delta = float((torch.maximum(ratio, 1 / ratio) < 1.05).float().mean())
+    assert delta > HELDOUT_SCENE0_REFINED_DELTA, delta
 
 
 @pytest.mark.slow
@@ -50,13 +57,17 @@ def test_real_pair_benchmark_and_the_bundled_weights_on_it(tmp_path):
     out = json.loads(run.stdout.strip().splitlines()[-1])
     rows = out["models"]
     sgbm = rows.pop("opencv_sgbm")
-    (ours,) = rows.values()
+    (refined,) = (v for k, v in rows.items() if k.endswith("+patchmatch"))
+    (ours,) = (v for k, v in rows.items() if not k.endswith("+patchmatch"))
     # The calibration and the metrics are right: SGBM, a well-known baseline, is good here.
     assert sgbm["abs_rel"] < 0.05 and sgbm["delta_1.05"] > 0.85 and sgbm["bad2_pct"] < 20
-    for row in (ours, sgbm):
+    for row in (ours, refined, sgbm):
         assert set(row) >= {"abs_rel", "delta_1.05", "epe_px", "bad2_pct"}
         assert all(np.isfinite(v) for v in row.values())
     assert ours["abs_rel"] < REAL_ABS_REL, ours
+    assert refined["abs_rel"] < REAL_REFINED["abs_rel"], refined
+    assert refined["bad2_pct"] < REAL_REFINED["bad2_pct"], refined
+    assert refined["delta_1.01"] > REAL_REFINED["delta_1.01"], refined
     assert figure.stat().st_size > 10_000
 
 

@@ -76,7 +76,13 @@ def test_every_public_name_has_a_section_in_api_md():
 
 @pytest.mark.parametrize(
     "cls",
-    [gdmvs.DepthResult, gdmvs.ModelConfig, gdmvs.StageConfig, gdmvs.model.ModelOutput],
+    [
+        gdmvs.DepthResult,
+        gdmvs.ModelConfig,
+        gdmvs.StageConfig,
+        gdmvs.PatchMatchConfig,
+        gdmvs.model.ModelOutput,
+    ],
     ids=lambda c: c.__name__,
 )
 def test_documented_fields_are_the_dataclass_fields(cls):

@@ -10,6 +10,7 @@ from gdmvs.api import DepthPredictor, DepthResult, estimate_depth
 from gdmvs.config import ModelConfig, StageConfig, preset
 from gdmvs.errors import GdmvsError, InputError, InputTypeError, WeightsError
 from gdmvs.model import GDPoseMVS
+from gdmvs.patchmatch import PatchMatchConfig
 from gdmvs.weights import load_model, save_model
 
 __all__ = [
@@ -20,6 +21,7 @@ __all__ = [
     "InputError",
     "InputTypeError",
     "ModelConfig",
+    "PatchMatchConfig",
     "StageConfig",
     "WeightsError",
     "__version__",

@@ -141,6 +141,7 @@ def _cmd_depth(args: argparse.Namespace) -> int:
             iters=None if args.iters is None else (args.iters[0], args.iters[1]),
             overwrite=args.overwrite,
             dtype=getattr(torch, args.dtype),
+            refine=None if args.refine == "none" else args.refine,
         )
         if args.colmap_workspace:
             write_colmap_workspace(
@@ -242,6 +243,13 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         choices=_DTYPES,
         default="float32",
         help="the networks' precision (float16: CUDA only; docs/performance.md)",
+    )
+    s.add_argument(
+        "--refine",
+        choices=["patchmatch", "none"],
+        default="patchmatch",
+        help="refine the network's depth by PatchMatch at full resolution (default), "
+        "or keep the network's output (docs/design.md)",
     )
     s.add_argument(
         "--colmap-workspace",

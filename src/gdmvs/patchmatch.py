@@ -51,73 +51,88 @@ _SEGMENT_EDGE_PX = 0.5
 _MIN_FACING = 0.1
 # Cost of a source that does not see a hypothesis (worse than any 1 - NCC).
 _UNSEEN_COST = 2.0
-_COLOUR = bool(int(__import__("os").environ.get("COLOUR", 0)))
 # The smallest side a pyramid level may have.
 _MIN_LEVEL_SIZE = 16
 
 
 @dataclass(frozen=True)
 class PatchMatchConfig:
-    """Settings of :func:`patchmatch_refine` (defaults: docs/design.md).
+    """Settings of :func:`patchmatch_refine`; docs/design.md gives the reason for each default.
 
     Attributes:
-        iters: red-black iterations (each updates every pixel once) per
-            level of a pyramid, from the coarsest to the input's resolution;
-            each level halves the resolution of the next, ``(3, 1)``: three at
-            half resolution, then one at full.
+        iters: red-black iterations (each updates every pixel once) per level
+            of a pyramid, from the coarsest to the input's resolution; each
+            level halves the resolution of the next. ``(2, 1)``: two at half
+            resolution, then one at full.
         window_radius: half-size of the matching window, pixels.
-        window_step: distance between window samples (2: every other pixel).
+        window_step: distance between window samples (2: every other pixel,
+            so radius 4 gives 5 x 5 samples over 9 x 9 pixels).
         sigma_color: bilateral weight's intensity scale (grey levels in
-            [0, 1]); 0 weights every sample of the window equally.
-        sigma_space: bilateral weight's spatial scale, pixels.
-        view_selection: how the sources' costs are combined: ``"weighted"``,
-            per-pixel view weights shared by all the candidates of an
-            iteration (soft ACMM-style selection), or ``"topk"``, the mean of
-            each hypothesis's ``top_k`` best sources.
-        view_sigma: ``"weighted"``: cost scale of the view weights.
-        top_k: ``"topk"``: sources kept per pixel and hypothesis.
-        prior_weight: weight of the network prior, ``w c min(|log(d/d0)| /
-            prior_scale, 1)`` with ``c`` the network's confidence.
-        prior_scale: relative depth error at which the prior saturates.
+            [0, 1]); 0 weights the window by distance only.
+        sigma_space: the window weight's spatial scale, pixels.
+        colour: match the three colour channels (mean NCC) instead of grey
+            levels; about 2.3x slower.
+        view_selection: how the sources' costs combine: ``"weighted"``,
+            per-pixel view weights shared by every candidate of an iteration
+            (soft ACMM-style view selection), or ``"topk"``, the mean of each
+            candidate's ``top_k`` best sources.
+        view_sigma: ``"weighted"``: the cost scale of the view weights.
+        top_k: ``"topk"``: the sources kept per pixel and candidate.
+        prior_weight: weight of the network prior ``w c huber(log(d / d_net),
+            prior_scale)``, ``c`` the network's confidence; 0 turns it off.
+        prior_scale: relative depth error where the prior turns from
+            quadratic to linear.
         perturb_px: first perturbation radius, pixels along the epipolar
             line of the source where the match moves fastest; halves every
-            iteration.
-        perturb_normal: first normal perturbation, radians; halves every
-            iteration.
-        random_per_iter: random hypotheses drawn on the visible epipolar
-            segment per pixel and iteration.
+            iteration of a level.
+        perturb_normal: first normal perturbation, radians; halves likewise.
+        random_per_iter: random planes drawn on the visible epipolar segment
+            per pixel and iteration, at the coarsest level.
         min_texture: reference windows whose intensity standard deviation is
             below this are not matched (the prior decides there).
+        fill_occluded: fill the pixels no source sees (by the final depth,
+            :func:`occluded_in_all`) from the surface behind them.
+        occlusion_tol: relative depth margin of an occluder.
+        weak_match_cost: a pixel whose seed no source sees (the seed's own
+            occlusion estimate) keeps the seed unless the refined match there
+            costs less than this (NCC above 0.7); 2 or more turns it off.
+        use_network_seed: start from the network's depth (else from random
+            planes on the visible segment: the ablation's "no seed").
+        use_propagation: try the neighbours' planes (else perturbations and
+            random planes only: the ablation's "no propagation").
         chunk_pixels: pixels evaluated at once; bounds the memory.
-        seed: seed of the random hypotheses (the result is deterministic).
+        seed: seed of the random planes (the result is deterministic).
 
     Example:
         >>> cfg = PatchMatchConfig()
-        >>> cfg.window_samples
-        25
+        >>> cfg.window_samples, cfg.iters
+        (25, (2, 1))
         >>> PatchMatchConfig(top_k=0)
         Traceback (most recent call last):
         ...
         gdmvs.errors.InputError: PatchMatchConfig.top_k: expected an int >= 1, got 0
     """
 
-    iters: tuple[int, ...] = (3, 1)
+    iters: tuple[int, ...] = (2, 1)
     window_radius: int = 4
     window_step: int = 2
-    sigma_color: float = 0.1
+    sigma_color: float = 0.2
     sigma_space: float = 4.0
+    colour: bool = False
     view_selection: str = "weighted"
-    view_sigma: float = 0.3
+    view_sigma: float = 0.2
     top_k: int = 2
-    prior_weight: float = 0.1
+    prior_weight: float = 0.5
     prior_scale: float = 0.1
     perturb_px: float = 2.0
     perturb_normal: float = 0.3
     random_per_iter: int = 1
     min_texture: float = 2e-3
-    texture_scale: float = 0.0
     fill_occluded: bool = True
     occlusion_tol: float = 0.02
+    weak_match_cost: float = 0.3
+    use_network_seed: bool = True
+    use_propagation: bool = True
     chunk_pixels: int = 1 << 16
     seed: int = 0
 
@@ -150,7 +165,8 @@ class PatchMatchConfig:
             "perturb_px",
             "perturb_normal",
             "min_texture",
-            "texture_scale",
+            "occlusion_tol",
+            "weak_match_cost",
         ):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v >= 0 or not math.isfinite(v):
@@ -242,9 +258,9 @@ class _Scene(NamedTuple):
     pos: Tensor  # (N,) position of each raster index
     half: int  # positions [0, half) are colour 0
     uv: Tensor  # (N, 2) integer pixel coordinates
-    ref_centered: Tensor  # (N, n) w (I - mu) / sigma, zero where untextured
+    ref_centered: Tensor  # (N, C, n) w (I - mu) / sigma, zero where untextured
     ref_weights: Tensor  # (N, n) window weights summing to 1; (1, n) when shared
-    trust: Tensor  # (N,) in [0, 1], weight of the photometric cost (0: no texture)
+    textured: Tensor  # (N,) bool: the window has texture (else the prior decides)
     rays: Tensor  # (N, 3) K_ref^-1 [u, v, 1]
     ray_norms: Tensor  # (N,) their lengths
     k_inv_cols: Tensor  # (3, 2) the first two columns of K_ref^-1
@@ -253,7 +269,7 @@ class _Scene(NamedTuple):
     step: Tensor  # (S, 2, 3) K_s R_s K_ref^-1 [1, 0, 0] and [0, 1, 0], grid units
     epipole: Tensor  # (S, 3) K_s t_s, grid units
     px_per_grid: Tensor  # (2,) ((W - 1) / 2, (H - 1) / 2)
-    sources: Tensor  # (S, 1, H, W) grey source images
+    sources: Tensor  # (S, C, H, W) grey (C = 1) or colour source images
     inv_lo: Tensor  # (N,) smallest inverse depth seen by some source
     inv_hi: Tensor  # (N,) largest
     prior_inv: Tensor  # (N,) the network's inverse depth
@@ -264,13 +280,16 @@ Pixels = slice | Tensor
 """A set of positions: a contiguous slice, or an index tensor."""
 
 
-def _grey(images: Tensor) -> Tensor:
-    """``(V, 3, H, W)`` RGB in [0, 1] -> ``(V, 1, H, W)`` luma (ITU-R BT.601, kornia's)."""
-    from kornia.color import rgb_to_grayscale
+def _grey(images: Tensor, colour: bool) -> Tensor:
+    """``(V, 3, H, W)`` RGB in [0, 1] -> ``(V, 1, H, W)`` luma (ITU-R BT.601), or the RGB itself.
 
-    if _COLOUR:
+    The weights are written out rather than taken from kornia, whose first
+    import costs half a second, a tenth of the refinement's budget at 640 px.
+    """
+    if colour:
         return images
-    return rgb_to_grayscale(images)
+    w = torch.tensor([0.299, 0.587, 0.114], dtype=images.dtype, device=images.device)
+    return (images * w[:, None, None]).sum(1, keepdim=True)
 
 
 def _window_offsets(cfg: PatchMatchConfig, device: torch.device) -> Tensor:
@@ -286,13 +305,16 @@ def _reference_windows(
     """Window weights and standardised intensities of the reference (raster order).
 
     Args:
-        ref: ``(H, W)`` grey reference.
+        ref: ``(C, H, W)`` the reference, grey (``C = 1``) or colour.
         offsets: ``(n, 2)`` window offsets.
         cfg: the settings.
 
     Returns:
-        ``(centered (N, n), weights (N, n) or (1, n), textured (N,))``: the
-        weights are shared by every pixel when ``sigma_color`` is 0.
+        ``(centered (N, C, n), weights (N, n) or (1, n), textured (N,))``: the
+        weights are shared by every pixel when ``sigma_color`` is 0;
+        ``centered`` is ``w (I - mu) / sigma``, divided by the number of
+        textured channels, so that its dot product with source samples,
+        normalised by their spread, is the mean NCC.
     """
     C, H, W = ref.shape
     r = cfg.window_radius
@@ -317,11 +339,7 @@ def _reference_windows(
     )
     # Each channel's NCC counts by its share of the textured channels.
     centered = centered / ok.sum(-1).clamp_min(1)[:, None, None]
-    strength = sigma.square().mean(-1)
-    trust = (
-        strength / (strength + cfg.texture_scale**2) if cfg.texture_scale > 0 else textured.float()
-    )
-    return centered, w, torch.where(textured, trust, torch.zeros_like(trust))
+    return centered, w, textured
 
 
 def _visible_inverse_depth(
@@ -372,12 +390,12 @@ def _prepare(
 ) -> _Scene:
     V, _, H, W = images.shape
     dev = images.device
-    grey = _grey(images)
+    grey = _grey(images, cfg.colour)
     offsets = _window_offsets(cfg, dev)
-    centered, weights, trust = _reference_windows(grey[0], offsets, cfg)
+    centered, weights, textured = _reference_windows(grey[0], offsets, cfg)
     pix = G.pixel_grid(H, W, torch.float32, dev)
-    colour = (pix.sum(-1).long() % 2).bool()
-    order = torch.cat([(~colour).nonzero().squeeze(1), colour.nonzero().squeeze(1)])
+    black = (pix.sum(-1).long() % 2).bool()
+    order = torch.cat([(~black).nonzero().squeeze(1), black.nonzero().squeeze(1)])
     pos = torch.empty_like(order)
     pos[order] = torch.arange(H * W, device=dev)
     pix = pix[order]
@@ -393,11 +411,11 @@ def _prepare(
         size=(H, W),
         order=order,
         pos=pos,
-        half=int((~colour).sum()),
+        half=int((~black).sum()),
         uv=pix.long(),
         ref_centered=centered[order],
         ref_weights=weights if weights.shape[0] == 1 else weights[order],
-        trust=trust[order],
+        textured=textured[order],
         rays=rays,
         ray_norms=rays.norm(dim=-1),
         k_inv_cols=K_inv[:, :2],
@@ -557,6 +575,20 @@ def _uniform(n: int, gen: torch.Generator, device: torch.device) -> Tensor:
     return torch.rand(n, generator=gen, device=device)
 
 
+def _random_planes(
+    sc: _Scene, gen: torch.Generator, px: Pixels = slice(None)
+) -> tuple[Tensor, Tensor]:
+    """Planes drawn on each pixel's visible epipolar segment: uniform inverse depth, random normal.
+
+    Where no source sees the ray (an empty segment) the network's depth is
+    taken instead, so the plane is always usable.
+    """
+    lo, hi = sc.inv_lo[px], sc.inv_hi[px]
+    inv = lo + _uniform(len(lo), gen, lo.device) * (hi - lo)
+    inv = torch.where(hi > 0, inv, sc.prior_inv[px])
+    return inv, _random_normals(sc.rays[px], gen)
+
+
 def _usable(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor:
     """``(P,)`` the plane is in front of the camera at the pixel and faces it."""
     facing = -(normal * sc.rays[px]).sum(-1) > _MIN_FACING * sc.ray_norms[px]
@@ -601,9 +633,8 @@ class _State:
             photo = _aggregate(per_source, self.cfg.top_k)
         else:
             photo = (per_source * weights).sum(0)
-        trust = self.sc.trust[px]
-        photo = torch.where(trust > 0, photo, torch.ones_like(photo))
-        return photo, trust * photo + _prior_cost(self.sc, px, inv, self.cfg)
+        photo = torch.where(self.sc.textured[px], photo, torch.ones_like(photo))
+        return photo, photo + _prior_cost(self.sc, px, inv, self.cfg)
 
     def select(self, px: slice, candidates: list[tuple[Tensor, Tensor]]) -> None:
         """Score each pixel's candidate planes together and keep the best; renew the view weights.
@@ -613,7 +644,7 @@ class _State:
         """
         cfg, sc = self.cfg, self.sc
         for p, j in _chunks(px, cfg.chunk_pixels):
-            per = torch.stack([_source_costs(sc, p, inv[j], nrm[j]) for inv, nrm in candidates])
+            per = self._candidate_costs(p, j, candidates)
             usable = torch.stack([_usable(sc, p, inv[j], nrm[j]) for inv, nrm in candidates])
             per = torch.where(usable[:, None], per, torch.full_like(per, _UNSEEN_COST))
             weights = _view_weights(per.amin(0), cfg.view_sigma)
@@ -642,19 +673,62 @@ class _State:
             self.inv[p], self.normal[p] = best_inv, best_normal
             self.photo[p], self.cost[p] = best_photo, best_cost
 
-    def offer(self, px: slice, inv: Tensor, normal: Tensor) -> None:
-        """Keep each candidate plane that costs less than the pixel's current one."""
+    def _candidate_costs(
+        self, p: slice, j: slice, candidates: list[tuple[Tensor, Tensor]]
+    ) -> Tensor:
+        """``(C, S, P)`` per-source costs of every candidate at the chunk ``p``.
+
+        A candidate that is the first one's plane again (a neighbour that
+        already shares the pixel's plane, as whole regions do once it has
+        spread) is not evaluated twice: its costs are copied.
+        """
         sc = self.sc
+        first_inv, first_normal = candidates[0][0][j], candidates[0][1][j]
+        first = _source_costs(sc, p, first_inv, first_normal)
+        out = [first]
+        for inv, nrm in candidates[1:]:
+            inv, nrm = inv[j], nrm[j]
+            same = ((inv - first_inv).abs() <= 1e-6 * first_inv) & (nrm == first_normal).all(-1)
+            if 4 * int(same.sum()) < len(same):  # few repeats: a gather would cost more
+                out.append(_source_costs(sc, p, inv, nrm))
+                continue
+            costs = first.clone()
+            todo = (~same).nonzero().squeeze(1)
+            if len(todo):
+                costs[:, todo] = _source_costs(sc, todo + p.start, inv[todo], nrm[todo])
+            out.append(costs)
+        return torch.stack(out)
+
+    def offer(self, px: slice, inv: Tensor, normal: Tensor) -> None:
+        """Keep each candidate plane that costs less than the pixel's current one.
+
+        Most pixels get a new plane each time, so the whole slice is scored
+        (no gathers); only when few do are they picked out first.
+        """
+        sc, cfg = self.sc, self.cfg
         cur = self.inv[px]
         same = ((inv - cur).abs() <= 1e-6 * cur) & (normal == self.normal[px]).all(-1)
-        pick = (_usable(sc, px, inv, normal) & ~same).nonzero().squeeze(1)
-        if len(pick) == 0:
+        ok = _usable(sc, px, inv, normal) & ~same
+        n_ok = int(ok.sum())
+        if n_ok == 0:
             return
+        if 2 * n_ok > len(ok):
+            photo, cost = torch.empty_like(inv), torch.empty_like(inv)
+            for p, j in _chunks(px, cfg.chunk_pixels):
+                per = _source_costs(sc, p, inv[j], normal[j])
+                photo[j], cost[j] = self._score(p, per, self.weights[:, p], inv[j])
+            better = ok & (cost < self.cost[px])
+            self.inv[px] = torch.where(better, inv, cur)
+            self.normal[px] = torch.where(better[:, None], normal, self.normal[px])
+            self.photo[px] = torch.where(better, photo, self.photo[px])
+            self.cost[px] = torch.where(better, cost, self.cost[px])
+            return
+        pick = ok.nonzero().squeeze(1)
         p, inv, normal = pick + px.start, inv[pick], normal[pick]
         photo = torch.empty_like(inv)
         cost = torch.empty_like(inv)
-        for i in range(0, len(p), self.cfg.chunk_pixels):
-            j = slice(i, i + self.cfg.chunk_pixels)
+        for i in range(0, len(p), cfg.chunk_pixels):
+            j = slice(i, i + cfg.chunk_pixels)
             per = _source_costs(sc, p[j], inv[j], normal[j])
             photo[j], cost[j] = self._score(p[j], per, self.weights[:, p[j]], inv[j])
         better = cost < self.cost[p]
@@ -684,8 +758,11 @@ def _neighbour(sc: _Scene, px: slice, du: int, dv: int) -> Tensor:
     return sc.pos[v * W + u]
 
 
-def _iterate(state: _State, iters: int, cfg: PatchMatchConfig, gen: torch.Generator) -> None:
+def _iterate(
+    state: _State, iters: int, cfg: PatchMatchConfig, gen: torch.Generator, coarsest: bool
+) -> None:
     """Red-black PatchMatch: propagation, then perturbations and random planes, per half."""
+    randoms = cfg.random_per_iter if coarsest else 0
     sc = state.sc
     N = len(sc.order)
     dev = sc.rays.device
@@ -696,7 +773,7 @@ def _iterate(state: _State, iters: int, cfg: PatchMatchConfig, gen: torch.Genera
         for px in halves:
             P = px.stop - px.start
             candidates = [(state.inv[px], state.normal[px])]
-            for du, dv in _NEIGHBOURS:
+            for du, dv in _NEIGHBOURS if cfg.use_propagation else ():
                 j = _neighbour(sc, px, du, dv)
                 cand = plane_depth_at(state.inv[j], state.normal[j], sc.rays[j], sc.rays[px])
                 candidates.append((cand, state.normal[j]))
@@ -707,16 +784,8 @@ def _iterate(state: _State, iters: int, cfg: PatchMatchConfig, gen: torch.Genera
                 state.offer(px, state.inv[px] + shift, state.normal[px])
             if angle > 0:
                 state.offer(px, state.inv[px], _perturb_normals(state.normal[px], angle, gen))
-            if radius_px > 0 and angle > 0:
-                rate = _px_per_inverse_depth(sc, px, state.inv[px])
-                shift = (2 * _uniform(P, gen, dev) - 1) * radius_px / rate
-                state.offer(
-                    px, state.inv[px] + shift, _perturb_normals(state.normal[px], angle, gen)
-                )
-            for _ in range(cfg.random_per_iter):
-                lo, hi = sc.inv_lo[px], sc.inv_hi[px]
-                inv = lo + _uniform(P, gen, dev) * (hi - lo)
-                state.offer(px, inv, _random_normals(sc.rays[px], gen))
+            for _ in range(randoms):
+                state.offer(px, *_random_planes(sc, gen, px))
 
 
 def patchmatch_refine(
@@ -767,23 +836,38 @@ def patchmatch_refine(
     state: _State | None = None
     for (imgs, K_l, seed_l, conf_l), iters in zip(levels, cfg.iters, strict=True):
         sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg)
-        normal = G.depth_normals(seed_l, K_l[0]).reshape(-1, 3)[sc.order]
-        seeds = [(sc.prior_inv, normal)]
+        coarsest = state is None
+        # The coarsest level starts from the network's planes, each finer one from
+        # the level above (the network stays in the prior).
         if state is not None:
-            seeds.insert(0, _upsample_planes(state, sc))
+            seeds = [_upsample_planes(state, sc)]
+        elif cfg.use_network_seed:
+            seeds = [(sc.prior_inv, G.depth_normals(seed_l, K_l[0]).reshape(-1, 3)[sc.order])]
+        else:
+            seeds = [_random_planes(sc, gen)]
         state = _State(sc, seeds, cfg)
-        _iterate(state, iters, cfg, gen)
+        _iterate(state, iters, cfg, gen, coarsest)
     assert state is not None
-    matched = state.raster((state.sc.trust > 0) & (state.photo < _UNSEEN_COST))
+    cost = state.raster(state.photo)
+    matched = state.raster(state.sc.textured) & (cost < _UNSEEN_COST)
     inv = state.raster(state.inv)
     normal = state.raster(state.normal)
     hidden = occluded_in_all(scale / inv, K, P.float(), cfg.occlusion_tol, occluders=matched)
     if cfg.fill_occluded:
         inv, normal = _fill_from_background(inv, normal, ~hidden, K, P.float())
+    # Where the seed itself is hidden from every source, a weak match found
+    # elsewhere is more likely a wrong surface than a better depth: keep the seed.
+    keep_seed = occluded_in_all(depth, K, P.float(), cfg.occlusion_tol) & (
+        cost > cfg.weak_match_cost
+    )
+    if bool(keep_seed.any()):
+        inv = torch.where(keep_seed, scale / depth, inv)
+        normal = torch.where(keep_seed[..., None], G.depth_normals(depth, K[0]), normal)
+        hidden = hidden | keep_seed
     return PatchMatchResult(
         depth=scale / inv,
         normals=normal,
-        cost=state.raster(state.photo),
+        cost=cost,
         matched=matched & ~hidden,
         hidden=hidden,
     )

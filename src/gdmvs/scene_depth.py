@@ -6,6 +6,7 @@ COLMAP scene (see :func:`gdmvs.io.load_scene`) and writes, per view::
     OUT/depth/<key>.pfm        metric depth, at the image's own resolution; 0 where no source sees
     OUT/confidence/<key>.pfm   confidence in [0, 1], same size
     OUT/mask/<key>.png         255 where some source sees the pixel, 0 elsewhere
+    OUT/normal/<key>.pfm       refined runs: unit normals (H, W, 3), camera axes
     OUT/preview/<key>.png      inverse depth, colour-mapped (turbo)
     OUT/meta/<key>.json        what made them: weights hash, max size, iterations, sources
 
@@ -52,7 +53,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from gdmvs._version import __version__
-from gdmvs.api import MIN_IMAGE_SIZE, DepthPredictor, world_points
+from gdmvs.api import MIN_IMAGE_SIZE, REFINEMENTS, DepthPredictor, world_points
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
 from gdmvs.fusion import iter_fused_clouds
 from gdmvs.geometry import depth_normals, scale_intrinsics
@@ -87,12 +88,13 @@ __all__ = [
     "write_colmap_workspace",
 ]
 
-DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR = (
+DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR, NORMAL_DIR = (
     "depth",
     "confidence",
     "preview",
     "meta",
     "mask",
+    "normal",
 )
 """Sub-folders of an output folder of :func:`estimate_scene_depths`."""
 
@@ -291,8 +293,18 @@ def _predict_view(
     max_size: int | None,
     iters: tuple[int, int] | None,
     dtype: torch.dtype = torch.float32,
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
-    """Depth, confidence and "seen" ``(H, W)`` of one reference view at its image's resolution."""
+    refine: str | None = "patchmatch",
+) -> tuple[
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.float32] | None,
+]:
+    """Depth, confidence, "seen" and normals of one reference view at its image's resolution.
+
+    Depth, confidence and "seen" are ``(H, W)``; normals ``(H, W, 3)`` in
+    refined runs, else ``None``.
+    """
     ref_image = load_image(scene.image_paths[ref])
     _check_camera_fits(scene, ref, ref_image.shape[:2])
     h0, w0 = ref_image.shape[:2]
@@ -322,7 +334,13 @@ def _predict_view(
     del ref_image
     try:
         res = predictor(
-            images[0], images[1:], np.stack(Ks), scene.poses[views], iters=iters, dtype=dtype
+            images[0],
+            images[1:],
+            np.stack(Ks),
+            scene.poses[views],
+            iters=iters,
+            dtype=dtype,
+            refine=refine,
         )
     except InputError as exc:
         # Cameras or images of this view break the conventions: name the view.
@@ -332,13 +350,16 @@ def _predict_view(
     conf = res.confidence.detach().to("cpu", torch.float32)
     assert res.seen is not None
     seen = res.seen.detach().cpu().numpy()
+    normals = None if res.normals is None else res.normals.detach().to("cpu", torch.float32).numpy()
     if depth.shape != (h0, w0):
         # Interpolate inverse depth: it is what the network regresses, and it
         # keeps depth discontinuities from producing far-away mixtures.
         depth = 1.0 / _to_size(1.0 / depth, (h0, w0))
         conf = _to_size(conf, (h0, w0)).clamp(0.0, 1.0)
         seen = resize_with_intrinsics(seen, np.eye(3), (h0, w0), "nearest")[0]
-    return depth.numpy(), conf.numpy(), seen
+        if normals is not None:  # a normal is a direction: nearest, never a blend
+            normals = resize_with_intrinsics(normals, np.eye(3), (h0, w0), "nearest")[0]
+    return depth.numpy(), conf.numpy(), seen, normals
 
 
 def _paths(out: Path, key: str) -> tuple[Path, Path, Path]:
@@ -357,6 +378,10 @@ def _mask_path(out: Path, key: str) -> Path:
     return out / MASK_DIR / f"{key}.png"
 
 
+def _normal_path(out: Path, key: str) -> Path:
+    return out / NORMAL_DIR / f"{key}.pfm"
+
+
 def _weights_hash(model: GDPoseMVS) -> str:
     """SHA-256 of the model's configuration and parameters (what the depth depends on)."""
     h = hashlib.sha256(model.config.to_json().encode())
@@ -368,7 +393,7 @@ def _weights_hash(model: GDPoseMVS) -> str:
 
 def _remove_stale_temporaries(out: Path, keys: list[str]) -> None:
     """Delete the temporary files a killed run left for these views (``atomic_write`` names)."""
-    for folder in (DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR):
+    for folder in (DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR, NORMAL_DIR):
         for key in keys:
             parent = (out / folder / key).parent
             if not parent.is_dir():
@@ -392,6 +417,7 @@ def estimate_scene_depths(
     iters: tuple[int, int] | None = None,
     overwrite: bool = False,
     dtype: torch.dtype = torch.float32,
+    refine: str | None = "patchmatch",
 ) -> list[str]:
     """Estimate the depth of every view of a scene folder and write it to ``out_dir``.
 
@@ -405,7 +431,9 @@ def estimate_scene_depths(
     <key>.pfm`` (float32 in [0, 1]) and ``out_dir/preview/<key>.png`` (RGB
     uint8), ``out_dir/mask/<key>.png`` (255 where some source sees the
     pixel; the depth is 0 elsewhere) and ``out_dir/meta/<key>.json`` (the
-    weights' SHA-256, ``max_size``, ``iters`` and ``num_src`` that made them), with ``<key>`` from
+    weights' SHA-256, ``max_size``, ``iters``, ``num_src``, ``dtype`` and ``refine`` that made
+    them), and, refined, ``out_dir/normal/<key>.pfm`` (unit normals in camera axes), with
+    ``<key>`` from
     :func:`view_key`. Views whose depth and confidence exist with a record of
     the same settings are skipped, so an interrupted run resumes; other
     settings redo them. Views without any source are skipped with a warning. A
@@ -431,6 +459,7 @@ def estimate_scene_depths(
         iters: ``(coarse, fine)`` iterations; default the model's.
         overwrite: redo every view, whatever exists.
         dtype: the networks' precision (see :func:`gdmvs.estimate_depth`).
+        refine: ``"patchmatch"`` or ``None``, as in :func:`gdmvs.estimate_depth`.
 
     Returns:
         The image names of the views written by this call (skipped views not
@@ -480,6 +509,8 @@ def estimate_scene_depths(
         if not ok:
             raise InputError("iters", "(coarse, fine) iteration counts, each >= 0", repr(iters))
         iters = (int(iters[0]), int(iters[1]))
+    if refine not in REFINEMENTS:
+        raise InputError("refine", "'patchmatch' or None", repr(refine))
     scene = load_scene(scene_dir, format=format, num_src=num_src)
     keys = _scene_keys(scene)
     out = Path(out_dir)
@@ -510,6 +541,7 @@ def estimate_scene_depths(
         "iters": list(iters) if iters is not None else None,
         "num_src": num_src,
         "dtype": str(dtype).removeprefix("torch."),
+        "refine": refine,
     }
     todo = []
     for v in runnable:
@@ -528,7 +560,9 @@ def estimate_scene_depths(
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
         try:
-            depth, conf, seen = _predict_view(pred, scene, v, max_size, iters, dtype)
+            depth, conf, seen, normals = _predict_view(
+                pred, scene, v, max_size, iters, dtype, refine
+            )
         except (SceneFormatError, InputError, OSError) as exc:
             failed.append((scene.names[v], str(exc)))
             continue
@@ -541,6 +575,11 @@ def estimate_scene_depths(
         with atomic_write(_meta_path(out, keys[v])) as tmp:
             tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
         write_pfm(conf_path, conf)
+        normal_path = _normal_path(out, keys[v])
+        if normals is not None:
+            write_pfm(normal_path, np.where(seen[..., None], normals, 0.0))
+        else:
+            normal_path.unlink(missing_ok=True)  # not this run's: never mix runs
         write_pfm(depth_path, depth)
         written.append(scene.names[v])
     if failed:
@@ -627,7 +666,9 @@ def write_colmap_workspace(
     :func:`gdmvs.io.write_colmap_text`), ``workspace/stereo/depth_maps/
     <name>.geometric.bin`` (depth, 0 where no source sees the pixel or the
     confidence is below ``min_confidence``), ``stereo/normal_maps/
-    <name>.geometric.bin`` (normals from the depth, in camera axes) and
+    <name>.geometric.bin`` (camera axes: the refinement's normals,
+    ``normal/<key>.pfm``, where the run wrote them, else normals derived
+    from the depth, :func:`gdmvs.geometry.depth_normals`) and
     ``stereo/fusion.cfg`` / ``patch-match.cfg`` (the image list). Then, e.g.,
     ``colmap stereo_fusion --workspace_path WS --input_type geometric
     --output_path fused.ply``.
@@ -666,9 +707,14 @@ def write_colmap_workspace(
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
         name = scene.names[v]
         write_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", depth)
-        d64 = torch.from_numpy(depth.astype(np.float64))
-        n_cam = depth_normals(d64, torch.from_numpy(np.array(scene.K[v], np.float64)))
-        normals = torch.where(d64[..., None] > 0, n_cam, 0.0).numpy()
+        normal_path = _normal_path(out_root, key)
+        if normal_path.is_file():
+            n_cam = read_pfm(normal_path).astype(np.float64)
+        else:
+            d64 = torch.from_numpy(depth.astype(np.float64))
+            K64 = torch.from_numpy(np.array(scene.K[v], np.float64))
+            n_cam = depth_normals(d64, K64).numpy()
+        normals = np.where(depth[..., None] > 0, n_cam, 0.0)
         write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
         dest = ws / "images" / name
         dest.parent.mkdir(parents=True, exist_ok=True)

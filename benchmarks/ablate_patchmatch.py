@@ -1,0 +1,113 @@
+"""The PatchMatch refinement's ablation on both benchmarks; prints one JSON line.
+
+    python benchmarks/ablate_patchmatch.py                 # 10 held-out scenes + the real pair
+    python benchmarks/ablate_patchmatch.py --scenes 50 --rows default no_prior
+
+Each row changes one setting of ``PatchMatchConfig()`` (the shipped
+defaults) and nothing else; ``network`` is the bundled network's own output,
+the seed every other row refines. The network runs once per image, so every
+row refines the same depth and confidence. Held-out: the first ``--scenes``
+scenes of ``heldout_scenes(50, 256, 320, 5)``; AbsRel, delta < 1.05 and
+< 1.01 over all pixels, and the seconds per scene of the refinement alone.
+Real: the Middlebury pair of ``eval_real.py`` at 640 px wide, its metrics
+and the refinement's seconds. The table in docs/design.md comes from this
+script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import eval_real
+
+from gdmvs import DepthPredictor
+from gdmvs.data.synthetic import heldout_scenes
+from gdmvs.io.images import resize_with_intrinsics
+from gdmvs.patchmatch import PatchMatchConfig, patchmatch_refine
+
+ROWS: dict[str, dict[str, object]] = {
+    "network": {},
+    "default": {},
+    "no_network_seed": {"use_network_seed": False},
+    "no_propagation": {"use_propagation": False},
+    "no_prior": {"prior_weight": 0.0},
+    "view_selection_top2": {"view_selection": "topk", "top_k": 2},
+    "view_selection_mean": {"view_selection": "topk", "top_k": 64},
+    "no_occlusion_fill": {"fill_occluded": False},
+    "one_level": {"iters": (3,)},
+    "bilateral": {"sigma_color": 0.2},
+    "colour": {"colour": True},
+}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--scenes", type=int, default=10)
+    p.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
+    p.add_argument("--width", type=int, default=640)
+    args = p.parse_args()
+    predict = DepthPredictor()
+    scenes = heldout_scenes(args.scenes, 256, 320, 5)
+    seeds = [predict(s.images[0], s.images[1:], s.K, s.poses, refine=None) for s in scenes]
+    pair = eval_real.load_pair()
+    H, W = pair.depth.shape
+    size = (round(H * args.width / W), args.width)
+    left, K_l = resize_with_intrinsics(pair.left, pair.K_left, size)
+    right, K_r = resize_with_intrinsics(pair.right, pair.K_right, size)
+    K = torch.from_numpy(np.stack([K_l, K_r])).float()
+    poses = torch.from_numpy(eval_real.poses()).float()
+    images = torch.from_numpy(np.stack([left, right])).permute(0, 3, 1, 2).float() / 255
+    real_seed = predict(left, [right], K, poses, refine=None)
+
+    rows = {}
+    for name in args.rows:
+        cfg = PatchMatchConfig(**ROWS[name]) if name != "network" else None  # type: ignore[arg-type]
+        abs_rel = d105 = d101 = 0.0
+        n, seconds = 0, 0.0
+        for s, seed in zip(scenes, seeds, strict=True):
+            depth = seed.depth
+            if cfg is not None:
+                t0 = time.perf_counter()
+                depth = patchmatch_refine(
+                    s.images, s.K, s.poses, seed.depth, seed.confidence, cfg
+                ).depth
+                seconds += time.perf_counter() - t0
+            ratio = depth / s.depths[0]
+            worst = torch.maximum(ratio, 1 / ratio)
+            abs_rel += float((ratio - 1).abs().sum())
+            d105 += float((worst < 1.05).sum())
+            d101 += float((worst < 1.01).sum())
+            n += ratio.numel()
+        held = {
+            "abs_rel": round(abs_rel / n, 4),
+            "delta_1.05": round(d105 / n, 4),
+            "delta_1.01": round(d101 / n, 4),
+            "seconds_per_scene": round(seconds / len(scenes), 2),
+        }
+        depth, t0 = real_seed.depth, time.perf_counter()
+        if cfg is not None:
+            depth = patchmatch_refine(
+                images, K, poses, real_seed.depth, real_seed.confidence, cfg
+            ).depth
+        real = {
+            **eval_real.scores(eval_real._resize_inverse(depth.double().numpy(), (H, W)), pair),
+            "seconds": round(time.perf_counter() - t0, 2),
+        }
+        rows[name] = {
+            "changes": {k: str(v) for k, v in ROWS[name].items()},
+            "heldout": held,
+            "real": real,
+        }
+    print(json.dumps({"benchmark": "ablate_patchmatch", "scenes": args.scenes, "rows": rows}))
+
+
+if __name__ == "__main__":
+    main()
