@@ -42,8 +42,9 @@ ROWS: dict[str, dict[str, object]] = {
     "view_selection_top2": {"view_selection": "topk", "top_k": 2},
     "view_selection_mean": {"view_selection": "topk", "top_k": 64},
     "no_occlusion_fill": {"fill_occluded": False},
+    "no_weak_match_rule": {"weak_match_cost": 2.0},
     "one_level": {"iters": (3,)},
-    "bilateral": {"sigma_color": 0.2},
+    "no_bilateral": {"sigma_color": 0.0},
     "colour": {"colour": True},
 }
 

@@ -56,7 +56,13 @@ def test_iterations_on_request(net):
     res = estimate_depth(images[0], images[1:], K, poses, model=net, return_iterations=True)
     assert len(res.iterations) == TINY.coarse.iters + TINY.fine.iters
     assert all(d.shape == (H, W) for d in res.iterations)
-    assert torch.equal(res.iterations[-1], res.depth)
+    # The iterations are the network's; its last is the depth that seeds the refinement.
+    plain = estimate_depth(images[0], images[1:], K, poses, model=net, refine=None)
+    assert torch.equal(res.iterations[-1], plain.depth)
+    plain_its = estimate_depth(
+        images[0], images[1:], K, poses, model=net, refine=None, return_iterations=True
+    )
+    assert torch.equal(plain_its.iterations[-1], plain_its.depth)
     assert estimate_depth(images[0], images[1:], K, poses, model=net).iterations == ()
 
 

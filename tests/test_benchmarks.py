@@ -45,7 +45,9 @@ def test_bench_forward_times_the_refinement_beside_the_network():
     (row,) = out["results"]
     assert out["preset"] == "bundled" and row["views"] == 2
     assert row["refine_seconds"] > 0
-    assert row["refine_over_network"] == round(row["refine_seconds"] / row["seconds"], 2)
+    # Both times are printed rounded to the millisecond; the ratio is of the raw times.
+    ratio = row["refine_seconds"] / row["seconds"]
+    assert abs(row["refine_over_network"] - ratio) <= 0.005 + 0.001 * (1 + ratio) / row["seconds"]
 
 
 def test_eval_heldout_takes_iterations_and_dtype():

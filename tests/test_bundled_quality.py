@@ -22,9 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # What the bundled weights reach (docs/weights.md, docs/design.md), and the guards a little under.
 HELDOUT_SCENE0_ABS_REL = 0.15  # held-out scene 0, 256x320, 5 views, network: 0.136
-HELDOUT_SCENE0_REFINED_DELTA = 0.60  # the same, refined: delta < 1.05 of REFINED_SCENE0
+HELDOUT_SCENE0_REFINED_DELTA = 0.66  # the same, refined: delta < 1.05 0.694 (network 0.526)
 REAL_ABS_REL = 0.075  # Middlebury Motorcycle at 640 px wide, network: 0.0656
-REAL_REFINED = {"abs_rel": 0.065, "bad2_pct": 19.0, "delta_1.01": 0.68}  # refined: REFINED_REAL
+# refined: AbsRel 0.040, bad-2 16.6%, delta < 1.01 0.724
+REAL_REFINED = {"abs_rel": 0.045, "bad2_pct": 18.0, "delta_1.01": 0.70}
 
 
 @pytest.mark.slow

@@ -189,6 +189,40 @@ def test_every_view_gets_depth_confidence_and_preview(scene, tmp_path, weights):
     assert not [p for p in out.rglob("*") if ".tmp" in p.name]
 
 
+def test_refined_runs_write_normals_and_record_the_refinement(mvsnet_scene, tmp_path, weights):
+    from gdmvs.scene_depth import read_colmap_array, write_colmap_workspace
+
+    out = tmp_path / "out"
+    run_depth(mvsnet_scene, out, weights)
+    K = load_scene(mvsnet_scene).K
+    for v in range(V):
+        n = read_pfm(out / "normal" / f"{v:08d}.pfm")
+        seen = load_image(out / "mask" / f"{v:08d}.png")[..., 0] == 255
+        assert n.shape == (H, W, 3) and (n[~seen] == 0).all()
+        assert np.allclose(np.linalg.norm(n[seen], axis=-1), 1, atol=1e-4)
+        # Facing the camera: against the pixel's viewing ray.
+        rays = np.stack([*np.meshgrid(np.arange(W), np.arange(H)), np.ones((H, W))], -1)
+        rays = rays @ np.linalg.inv(K[v]).T
+        assert ((n * rays).sum(-1)[seen] < 0).all()
+        meta = json.loads((out / "meta" / f"{v:08d}.json").read_text())
+        assert meta["settings"]["refine"] == "patchmatch"
+    # The COLMAP workspace carries the refinement's normals where the depth is kept.
+    ws = tmp_path / "ws"
+    names = write_colmap_workspace(mvsnet_scene, out, ws)
+    n0 = read_colmap_array(ws / "stereo" / "normal_maps" / f"{names[0]}.geometric.bin")
+    d0 = read_colmap_array(ws / "stereo" / "depth_maps" / f"{names[0]}.geometric.bin")
+    want = np.where(d0[..., None] > 0, read_pfm(out / "normal" / "00000000.pfm"), 0)
+    np.testing.assert_allclose(n0, want, atol=1e-6)
+    # The network's own output: a different setting, so every view is redone, without normals.
+    assert len(run_depth(mvsnet_scene, out, weights, refine=None)) == V
+    assert not list((out / "normal").glob("*.pfm"))
+    meta = json.loads((out / "meta" / "00000000.json").read_text())
+    assert meta["settings"]["refine"] is None
+    with pytest.raises(InputError, match="refine"):
+        run_depth(mvsnet_scene, tmp_path / "bad", weights, refine="sgbm")
+    assert not (tmp_path / "bad").exists()
+
+
 def test_max_size_runs_smaller_and_writes_the_input_resolution(
     mvsnet_scene, tmp_path, weights, monkeypatch
 ):
@@ -416,6 +450,17 @@ def test_python_m_gdmvs_depth(mvsnet_scene, tmp_path, weights):
     assert res.returncode == 0, res.stderr
     assert "wrote 2 depth maps" in res.stdout
     assert sorted(p.name for p in (out / "depth").iterdir()) == ["00000001.pfm", "00000003.pfm"]
+    assert sorted(p.name for p in (out / "normal").iterdir()) == ["00000001.pfm", "00000003.pfm"]
+
+
+def test_gdmvs_depth_refine_none_writes_the_networks_output(mvsnet_scene, tmp_path, weights):
+    out = tmp_path / "out"
+    args = ["depth", str(mvsnet_scene), "--out", str(out), "--weights", str(weights)]
+    args += ["--device", "cpu", "--iters", "1", "1", "--no-progress", "--refine", "none"]
+    assert main(args) == 0
+    assert not (out / "normal").exists()
+    meta = json.loads((out / "meta" / "00000000.json").read_text())
+    assert meta["settings"]["refine"] is None
 
 
 # --- fusion ----------------------------------------------------------------------

@@ -60,8 +60,10 @@ class DepthResult:
             refinement matched the pixel, the network's confidence where the
             window had no texture (the network's depth is kept there) and 0
             where no source sees the pixel's point (its depth was filled in).
-        iterations: when asked for, the depth after every iteration, coarse
-            then fine, each upsampled to the input resolution; else empty.
+        iterations: when asked for, the network's depth after every
+            iteration, coarse then fine, each upsampled to the input
+            resolution (the last is what the refinement starts from); else
+            empty.
         scale: the scene scale (mean reference-source baseline) the network
             ran in, ``()`` or ``(B,)``.
         seen: bool, ``True`` where some source sees the pixel's match; elsewhere

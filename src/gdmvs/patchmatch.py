@@ -51,6 +51,8 @@ _SEGMENT_EDGE_PX = 0.5
 _MIN_FACING = 0.1
 # Cost of a source that does not see a hypothesis (worse than any 1 - NCC).
 _UNSEEN_COST = 2.0
+# The background fill marches this many pixels per pass, for this many pixels at once.
+_FILL_STEPS, _FILL_CHUNK = 32, 1 << 16
 # The smallest side a pyramid level may have.
 _MIN_LEVEL_SIZE = 16
 
@@ -288,8 +290,8 @@ def _grey(images: Tensor, colour: bool) -> Tensor:
     """
     if colour:
         return images
-    w = torch.tensor([0.299, 0.587, 0.114], dtype=images.dtype, device=images.device)
-    return (images * w[:, None, None]).sum(1, keepdim=True)
+    r, g, b = images.unbind(1)
+    return (0.299 * r + 0.587 * g + 0.114 * b)[:, None]
 
 
 def _window_offsets(cfg: PatchMatchConfig, device: torch.device) -> Tensor:
@@ -300,14 +302,16 @@ def _window_offsets(cfg: PatchMatchConfig, device: torch.device) -> Tensor:
 
 
 def _reference_windows(
-    ref: Tensor, offsets: Tensor, cfg: PatchMatchConfig
+    ref: Tensor, offsets: Tensor, cfg: PatchMatchConfig, pos: Tensor
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Window weights and standardised intensities of the reference (raster order).
+    """Window weights and standardised intensities of the reference, in position order.
 
     Args:
         ref: ``(C, H, W)`` the reference, grey (``C = 1``) or colour.
         offsets: ``(n, 2)`` window offsets.
         cfg: the settings.
+        pos: ``(N,)`` the position of each raster pixel (written there
+            directly: no reordered copy of the ``(N, n)`` arrays is made).
 
     Returns:
         ``(centered (N, C, n), weights (N, n) or (1, n), textured (N,))``: the
@@ -317,29 +321,43 @@ def _reference_windows(
         normalised by their spread, is the mean NCC.
     """
     C, H, W = ref.shape
-    r = cfg.window_radius
+    r, n = cfg.window_radius, len(offsets)
     pad = F.pad(ref[None], (r, r, r, r), mode="replicate")[0]
-    vals = torch.stack(
-        [pad[:, r + dv : r + dv + H, r + du : r + du + W] for du, dv in offsets.tolist()], -1
-    )
-    vals = vals.reshape(C, H * W, len(offsets)).transpose(0, 1)  # (N, C, n)
-    logw = (-(offsets.to(ref.dtype) ** 2).sum(-1) / (2 * cfg.sigma_space**2))[None]
-    if cfg.sigma_color > 0:
-        diff = (vals - ref.reshape(C, -1).T[..., None]).square().mean(1)
-        logw = logw - diff / (2 * cfg.sigma_color**2)
-    w = torch.softmax(logw, dim=-1)  # (N, n) or (1, n)
-    mu = (w[:, None] * vals).sum(-1, keepdim=True)
-    sigma = (w[:, None] * (vals - mu) ** 2).sum(-1).clamp_min(0).sqrt()  # (N, C)
-    ok = sigma >= max(cfg.min_texture, 1e-6)
-    textured = ok.any(-1)
-    centered = torch.where(
-        ok[..., None],
-        w[:, None] * (vals - mu) / sigma.clamp_min(1e-6)[..., None],
-        torch.zeros_like(vals),
-    )
-    # Each channel's NCC counts by its share of the textured channels.
-    centered = centered / ok.sum(-1).clamp_min(1)[:, None, None]
-    return centered, w, textured
+    logw0 = (-(offsets.to(ref.dtype) ** 2).sum(-1) / (2 * cfg.sigma_space**2))[None]
+    shared = cfg.sigma_color == 0
+    centered = torch.empty(H * W, C, n, dtype=ref.dtype, device=ref.device)
+    weights = torch.softmax(logw0, -1) if shared else torch.empty(H * W, n, dtype=ref.dtype)
+    weights = weights.to(ref.device)
+    textured = torch.empty(H * W, dtype=torch.bool, device=ref.device)
+    # Rows in blocks of about chunk_pixels pixels: the (pixels, n) temporaries stay small.
+    rows = max(1, cfg.chunk_pixels // W)
+    for y0 in range(0, H, rows):
+        y1 = min(y0 + rows, H)
+        vals = torch.stack(
+            [pad[:, r + dv + y0 : r + dv + y1, r + du : r + du + W] for du, dv in offsets.tolist()],
+            -1,
+        )
+        vals = vals.reshape(C, -1, n).transpose(0, 1)  # (P, C, n)
+        logw = logw0
+        if not shared:
+            centre = ref[:, y0:y1].reshape(C, -1).T[..., None]
+            logw = logw0 - (vals - centre).square().mean(1) / (2 * cfg.sigma_color**2)
+        w = torch.softmax(logw, dim=-1)  # (P, n), or (1, n) when shared
+        mu = (w[:, None] * vals).sum(-1, keepdim=True)
+        sigma = (w[:, None] * (vals - mu) ** 2).sum(-1).clamp_min(0).sqrt()  # (P, C)
+        ok = sigma >= max(cfg.min_texture, 1e-6)
+        c = torch.where(
+            ok[..., None],
+            w[:, None] * (vals - mu) / sigma.clamp_min(1e-6)[..., None],
+            torch.zeros_like(vals),
+        )
+        # Each channel's NCC counts by its share of the textured channels.
+        block = pos[y0 * W : y1 * W]
+        centered[block] = c / ok.sum(-1).clamp_min(1)[:, None, None]
+        textured[block] = ok.any(-1)
+        if not shared:
+            weights[block] = w
+    return centered, weights, textured
 
 
 def _visible_inverse_depth(
@@ -392,13 +410,13 @@ def _prepare(
     dev = images.device
     grey = _grey(images, cfg.colour)
     offsets = _window_offsets(cfg, dev)
-    centered, weights, textured = _reference_windows(grey[0], offsets, cfg)
     pix = G.pixel_grid(H, W, torch.float32, dev)
     black = (pix.sum(-1).long() % 2).bool()
     order = torch.cat([(~black).nonzero().squeeze(1), black.nonzero().squeeze(1)])
     pos = torch.empty_like(order)
     pos[order] = torch.arange(H * W, device=dev)
     pix = pix[order]
+    centered, weights, textured = _reference_windows(grey[0], offsets, cfg, pos)
     K_inv = torch.linalg.inv(K[0])
     rays = G._apply(K_inv, G._homogeneous(pix))
     window = torch.cat([torch.ones_like(offsets[:, :1]), offsets], -1).T.float()
@@ -406,16 +424,22 @@ def _prepare(
         [[2.0 / max(W - 1, 1), 0, -1], [0, 2.0 / max(H - 1, 1), -1], [0, 0, 1]], device=dev
     )
     M = to_grid @ K[1:] @ src_T_ref[:, :3, :3] @ K_inv  # (S, 3, 3)
-    inv_lo, inv_hi = _visible_inverse_depth(pix, K, src_T_ref, H, W)
+    # In chunks of pixels: the lines are a dozen (S, N, 3) tensors at once.
+    segments = [
+        _visible_inverse_depth(part, K, src_T_ref, H, W)
+        for part in torch.split(pix, cfg.chunk_pixels)
+    ]
+    inv_lo = torch.cat([lo for lo, _ in segments])
+    inv_hi = torch.cat([hi for _, hi in segments])
     return _Scene(
         size=(H, W),
         order=order,
         pos=pos,
         half=int((~black).sum()),
         uv=pix.long(),
-        ref_centered=centered[order],
-        ref_weights=weights if weights.shape[0] == 1 else weights[order],
-        textured=textured[order],
+        ref_centered=centered,
+        ref_weights=weights,
+        textured=textured,
         rays=rays,
         ray_norms=rays.norm(dim=-1),
         k_inv_cols=K_inv[:, :2],
@@ -841,6 +865,7 @@ def patchmatch_refine(
         # the level above (the network stays in the prior).
         if state is not None:
             seeds = [_upsample_planes(state, sc)]
+            state = None  # the coarse level's arrays go before the finer level's state is built
         elif cfg.use_network_seed:
             seeds = [(sc.prior_inv, G.depth_normals(seed_l, K_l[0]).reshape(-1, 3)[sc.order])]
         else:
@@ -852,6 +877,9 @@ def patchmatch_refine(
     matched = state.raster(state.sc.textured) & (cost < _UNSEEN_COST)
     inv = state.raster(state.inv)
     normal = state.raster(state.normal)
+    # The per-position arrays (windows, weights, rays: most of the memory) go now,
+    # before the visibility steps allocate their own.
+    del state, sc, seeds, levels
     hidden = occluded_in_all(scale / inv, K, P.float(), cfg.occlusion_tol, occluders=matched)
     if cfg.fill_occluded:
         inv, normal = _fill_from_background(inv, normal, ~hidden, K, P.float())
@@ -953,27 +981,32 @@ def _fill_from_background(
     flat_keep = keep.reshape(-1)
     best = torch.full((len(todo),), math.inf, device=inv.device, dtype=inv.dtype)
     src = torch.zeros(len(todo), dtype=torch.long, device=inv.device)
+    steps = torch.arange(1, _FILL_STEPS + 1, device=inv.device, dtype=inv.dtype)
     for sign in (1.0, -1.0):
-        # March outwards in growing strides of steps, only for the pixels still looking.
+        # March outwards _FILL_STEPS pixels at a time, in chunks of pixels (bounded
+        # memory), for the pixels still looking.
         looking = torch.arange(len(todo), device=inv.device)
-        start = 1
+        start = 0
         while len(looking) and start < max(H, W):
-            stop = min(2 * start + 31, max(H, W))
-            steps = torch.arange(start, stop, device=inv.device, dtype=inv.dtype)
-            q = (pix[looking, None] + sign * steps[None, :, None] * d[looking, None]).round()
-            ok = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
-            idx = (q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)).long()
-            hit = ok & flat_keep[idx]
-            found = hit.any(1)
-            first = hit.float().argmax(1)
-            j = idx[torch.arange(len(looking), device=inv.device), first][found]
-            rows = looking[found]
-            cand = inv.reshape(-1)[j]
-            take = cand < best[rows]
-            best[rows[take]], src[rows[take]] = cand[take], j[take]
-            # Stop where the line has left the image or a kept pixel was found.
-            looking = looking[~found & ok[:, -1]]
-            start = stop
+            still = []
+            for part in torch.split(looking, _FILL_CHUNK):
+                along = (start + steps)[None, :, None] * d[part, None]
+                q = (pix[part, None] + sign * along).round()  # (T, L, 2)
+                ok = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0)
+                ok &= q[..., 1] <= H - 1
+                idx = (q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)).long()
+                hit = ok & flat_keep[idx]
+                found = hit.any(1)
+                first = hit.float().argmax(1)
+                j = idx[torch.arange(len(part), device=inv.device), first][found]
+                rows = part[found]
+                cand = inv.reshape(-1)[j]
+                take = cand < best[rows]
+                best[rows[take]], src[rows[take]] = cand[take], j[take]
+                # Stop where the line has left the image or a kept pixel was found.
+                still.append(part[~found & ok[:, -1]])
+            looking = torch.cat(still)
+            start += _FILL_STEPS
     inv_out, normal_out = inv.reshape(-1).clone(), normal.reshape(-1, 3).clone()
     found = torch.isfinite(best)
     inv_out[todo[found]] = best[found]
