@@ -45,6 +45,8 @@ ROWS: dict[str, dict[str, object]] = {
     "no_weak_match_rule": {"weak_match_cost": 2.0},
     "one_level": {"iters": (3,)},
     "no_bilateral": {"sigma_color": 0.0},
+    "dense_5x5": {"window_radius": 2, "window_step": 1},
+    "dense_7x7": {"window_radius": 3, "window_step": 1},
     "colour": {"colour": True},
 }
 

@@ -133,8 +133,17 @@ def test_camera_to_world_and_opengl_poses():
     X = torch.tensor([[0.3, 0.2, 4.0]], dtype=torch.float64)  # in front, OpenCV camera frame
     world = G.transform_points(c2w_cv, X)
     torch.testing.assert_close(G.transform_points(G.world_to_camera(c2w_gl, "opengl"), world), X)
-    with pytest.raises(ValueError, match="axes"):
+    with pytest.raises(InputError, match="axes"):
         G.world_to_camera(c2w_cv, "blender-ish")
+    # numpy in (what most tools write), a float64 tensor out: the same poses.
+    np_out = G.world_to_camera(c2w_gl.numpy(), "opengl")
+    assert isinstance(np_out, torch.Tensor) and np_out.dtype == torch.float64
+    torch.testing.assert_close(np_out, w2c)
+    torch.testing.assert_close(G.world_to_camera(c2w_cv[:3].tolist()), w2c.float())
+    with pytest.raises(InputError, match=r"camera_to_world: expected shape \(\*, 4, 4\)"):
+        G.world_to_camera(np.eye(3))
+    with pytest.raises(InputTypeError, match="camera_to_world"):
+        G.world_to_camera("poses.txt")
 
 
 def test_a_weak_source_is_dropped_with_a_warning(net):

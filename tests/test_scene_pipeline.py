@@ -20,6 +20,7 @@ from gdmvs.data.synthetic import render_scene
 from gdmvs.errors import InputError
 from gdmvs.fusion import fuse_depth_maps
 from gdmvs.io import (
+    PlyWriter,
     load_image,
     load_scene,
     read_pfm,
@@ -408,7 +409,9 @@ def _break_colmap_camera(root: Path) -> str:
         ("colmap", _break_colmap_camera),
     ],
 )
-def test_malformed_scene_gives_a_clear_error(layout, breaker, tmp_path, synth, weights, capsys):
+def test_malformed_scene_gives_a_clear_error(
+    layout, breaker, tmp_path, synth, weights, capsys, recwarn
+):
     root = make_scene(tmp_path / layout, synth, layout)
     culprit = breaker(root)
     args = ["depth", str(root), "--out", str(tmp_path / "out"), "--weights", str(weights)]
@@ -420,6 +423,9 @@ def test_malformed_scene_gives_a_clear_error(layout, breaker, tmp_path, synth, w
         assert err.startswith("gdmvs depth: 1 view(s) failed and were skipped")
         assert culprit in err
         assert len(list((tmp_path / "out" / "depth").glob("*.pfm"))) == len(synth.images) - 1
+        # Every other view uses it as a source: one warning, naming it, not one per view.
+        skipped = [str(w.message) for w in recwarn if "as a source" in str(w.message)]
+        assert len(skipped) == 1 and skipped[0].startswith(f"{culprit}: "), skipped
         return
     assert code == 2
     assert err.startswith("gdmvs depth: error: ")
@@ -432,6 +438,22 @@ def test_missing_scene_folder_is_an_error_not_a_traceback(tmp_path, capsys):
     assert main(["depth", str(tmp_path / "nope"), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("gdmvs depth: error: ") and "nope" in err
+
+
+def test_threads_option_sets_torchs_threads_and_refuses_nonsense(mvsnet_scene, tmp_path, capsys):
+    before = torch.get_num_threads()
+    ply = str(tmp_path / "c.ply")
+    args = ["fuse", str(mvsnet_scene), str(mvsnet_scene / "depths"), "--out", ply, "--no-progress"]
+    try:
+        assert main([*args, "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    for bad in ("0", "-2", "two"):
+        with pytest.raises(SystemExit) as exc:
+            main([*args, "--threads", bad])
+        assert exc.value.code == 2
+    assert "--threads" in capsys.readouterr().err
 
 
 def test_bad_shard_argument_is_a_usage_error(tmp_path, capsys):
@@ -560,6 +582,47 @@ def test_fuse_cli(mvsnet_scene, tmp_path, capsys):
     assert "no depth map for any view" in capsys.readouterr().err
     assert main([*args, "--min-confidence", "0.5", "--no-progress"]) == 2
     assert "confidence" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("missing", "command", "extra"),
+    [
+        ("plyfile", "fuse", "gdmvs[io]"),
+        ("scipy", "eval", "gdmvs[eval]"),
+        ("matplotlib", "demo", "gdmvs[io]"),
+    ],
+)
+def test_a_missing_extra_is_said_before_any_work(
+    missing, command, extra, mvsnet_scene, tmp_path, monkeypatch, capsys
+):
+    import gdmvs.demo
+    import gdmvs.scene_depth
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started before the dependency check")
+
+    monkeypatch.setattr(gdmvs.scene_depth, "iter_fused_clouds", no_work)
+    monkeypatch.setattr(gdmvs.scene_depth, "load_scene", no_work)
+    monkeypatch.setattr(gdmvs.demo, "render_scene", no_work)
+    monkeypatch.setitem(sys.modules, missing, None)  # import now raises ImportError
+    ply = str(tmp_path / "c.ply")
+    argv = {
+        "fuse": ["fuse", str(mvsnet_scene), str(mvsnet_scene / "depths"), "--out", ply],
+        "eval": ["eval", "--cloud", ply, "--gt", ply],
+        "demo": ["demo", "--out", str(tmp_path / "demo")],
+    }[command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"gdmvs {command}: error: ") and missing in err and extra in err, err
+    assert not (tmp_path / "c.ply").exists() and not (tmp_path / "demo").exists()
+    # The library says it as early: a PLY writer, before any vertex; the demo, before rendering.
+    if command == "fuse":
+        with pytest.raises(ImportError, match="plyfile"):
+            PlyWriter(ply)
+        assert not list(tmp_path.glob("c*"))  # no file, no temporary
+    if command == "demo":
+        with pytest.raises(ImportError, match="matplotlib"):
+            gdmvs.demo.run_demo(tmp_path / "demo")
 
 
 # --- evaluation ------------------------------------------------------------------

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 import torch
 from safetensors.torch import save_file
@@ -160,3 +163,17 @@ def test_bundled_weights_ship_with_the_package():
     model = load_model()
     assert isinstance(model, GDPoseMVS)
     assert read_metadata(path)["provenance"]
+
+
+def test_cli_output_into_a_closed_pipe_ends_quietly():
+    # `gdmvs info | head`: the reader is gone before the command writes.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gdmvs", "info"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err

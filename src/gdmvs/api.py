@@ -406,11 +406,14 @@ def prepare_inputs(
     """Check and convert user inputs to the network's batched float tensors.
 
     Args:
-        ref: reference image: torch ``(3, H, W)`` / ``(B, 3, H, W)`` float in
-            [0, 1], or numpy ``uint8`` ``(H, W, 3)`` / ``(B, H, W, 3)``.
+        ref: reference image: torch ``(3, H, W)`` / ``(B, 3, H, W)``, float in
+            [0, 1] or ``uint8``; numpy ``(H, W, 3)`` / ``(B, H, W, 3)``,
+            ``uint8`` or float in [0, 1]; or a PIL image (docs/api.md says
+            which modes).
         srcs: a list of source images like ``ref``, or one stacked array.
         K: ``(3, 3)`` shared, ``(V, 3, 3)`` or ``(B, V, 3, 3)`` intrinsics in pixels.
-        poses: ``(V, 4, 4)`` or ``(B, V, 4, 4)`` world-to-camera poses.
+        poses: ``(V, 4, 4)`` or ``(B, V, 4, 4)`` world-to-camera poses, or
+            ``3 x 4`` ``[R | t]`` matrices in the same layouts.
 
     Returns:
         ``(images (B, V, 3, H, W), K (B, V, 3, 3), poses (B, V, 4, 4), batched)``,
@@ -640,14 +643,19 @@ def estimate_depth(
     translation by ``s`` multiplies the depth by ``s``.
 
     Args:
-        ref: reference image: torch ``(3, H, W)`` / ``(B, 3, H, W)`` float in
-            [0, 1], or numpy ``uint8`` ``(H, W, 3)`` / ``(B, H, W, 3)``.
+        ref: reference image: torch ``(3, H, W)`` / ``(B, 3, H, W)``, float in
+            [0, 1] or ``uint8``; numpy ``(H, W, 3)`` / ``(B, H, W, 3)``,
+            ``uint8`` or float in [0, 1]; or a PIL image (RGB; RGBA loses its
+            alpha, greyscale and palette images become RGB; docs/api.md).
         srcs: source images like ``ref``: a list, or one stacked array
             (``(S, 3, H, W)`` torch, ``(S, H, W, 3)`` numpy; with a leading ``B``
             when batched).
         K: intrinsics in pixels, ``(3, 3)`` shared or ``(V, 3, 3)`` / ``(B, V, 3, 3)``
             per view (reference first); pixel centres at integer coordinates.
-        poses: world-to-camera ``(V, 4, 4)`` / ``(B, V, 4, 4)``, OpenCV axes.
+        poses: world-to-camera ``(V, 4, 4)`` / ``(B, V, 4, 4)``, or ``3 x 4``
+            ``[R | t]`` in the same layouts (COLMAP's ``cam_from_world``),
+            OpenCV axes; :func:`gdmvs.geometry.world_to_camera` converts
+            camera-to-world or OpenGL poses.
         weights: a gdmvs ``.safetensors`` file; ``None`` uses the bundled weights.
         model: a :class:`GDPoseMVS` to use instead of loading weights.
         iters: ``(coarse, fine)`` iterations; default the model's (8, 2).

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -223,9 +224,25 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return n
+
+
+def _add_threads(s: argparse.ArgumentParser) -> None:
+    s.add_argument(
+        "--threads",
+        type=_positive_int,
+        help="CPU threads for torch (default: torch's, one per core); see docs/performance.md",
+    )
+
+
 def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """The depth, fuse and eval subcommands."""
     s = sub.add_parser("depth", help="estimate depth for every view of an MVSNet or COLMAP scene")
+    _add_threads(s)
     s.add_argument("scene", help="MVSNet folder (cams/, pair.txt) or COLMAP workspace")
     s.add_argument("--out", required=True, help="output folder (depth/, confidence/, preview/)")
     s.add_argument("--format", choices=["mvsnet", "colmap"], help="default: detected")
@@ -265,6 +282,7 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     s.set_defaults(func=_cmd_depth)
 
     s = sub.add_parser("fuse", help="fuse a scene's depth maps into a PLY point cloud")
+    _add_threads(s)
     s.add_argument("scene", help="the scene folder the depth maps belong to")
     s.add_argument("depths", help="output folder of 'gdmvs depth', or a folder of <view>.pfm")
     s.add_argument("--out", required=True, help="output .ply")
@@ -279,6 +297,7 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     s.set_defaults(func=_cmd_fuse)
 
     s = sub.add_parser("eval", help="score depth maps or a point cloud against ground truth")
+    _add_threads(s)
     what = s.add_mutually_exclusive_group(required=True)
     what.add_argument("--depth", help="folder of predicted .pfm depth maps (matched by name)")
     what.add_argument("--cloud", help="predicted .ply point cloud")
@@ -317,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("demo", help="estimate the depth of a procedural scene and write pictures")
+    _add_threads(s)
     s.add_argument("--out", default="demo_out", help="output folder")
     s.add_argument(
         "--seed", type=int, default=1_000_000, help="scene seed (default: held-out scene 0)"
@@ -338,6 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_convert)
 
     s = sub.add_parser("train", help="train on procedural scenes or an MVSNet-format dataset")
+    _add_threads(s)
     s.add_argument("--data", default="synthetic", help="'synthetic' or a dataset root")
     s.add_argument(
         "--dataset",
@@ -394,13 +415,44 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _optional_dependencies(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """The optional modules a command will need, as ``(module, purpose)``."""
+    images = ("PIL.Image", f"gdmvs {args.command} (reading images)")
+    if args.command == "demo":
+        return [("matplotlib", "gdmvs demo (its figure)"), images]
+    if args.command == "depth":
+        return [images]
+    if args.command == "fuse":
+        return [("plyfile", "gdmvs fuse (writing the .ply)"), images]
+    if args.command == "eval" and args.cloud is not None:
+        return [("plyfile", "gdmvs eval --cloud"), ("scipy", "gdmvs eval --cloud")]
+    return []
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``gdmvs`` command; returns the exit status."""
     from gdmvs.errors import GdmvsError
+    from gdmvs.io._common import require
 
     args = build_parser().parse_args(argv)
+    # A missing extra is said before any work, not after a long run.
+    for module, purpose in _optional_dependencies(args):
+        try:
+            require(module, purpose)
+        except ImportError as e:
+            print(f"gdmvs {args.command}: error: {e}", file=sys.stderr)
+            return 2
+    if getattr(args, "threads", None) is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         code: int = args.func(args)
+        sys.stdout.flush()  # inside the try: a closed pipe shows here, not at exit
+    except BrokenPipeError:
+        # The reader stopped early (`gdmvs info | head`): end quietly, as Unix tools do.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except GdmvsError as e:
         print(f"gdmvs {args.command}: error: {e}", file=sys.stderr)
         return 2

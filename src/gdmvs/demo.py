@@ -6,6 +6,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -14,6 +15,7 @@ from gdmvs.api import DepthPredictor
 from gdmvs.data.synthetic import HELDOUT_FIRST_SEED, render_scene
 from gdmvs.geometry import pixel_grid, unproject
 from gdmvs.io import atomic_write, write_ply
+from gdmvs.io._common import require
 
 __all__ = ["DemoResult", "run_demo"]
 
@@ -35,16 +37,17 @@ class DemoResult:
     files: tuple[Path, ...]
 
 
+def _pyplot() -> Any:
+    """The pyplot module on the file-only Agg backend, or the extra to install."""
+    matplotlib = require("matplotlib", "gdmvs demo's figure")
+    matplotlib.use("Agg")
+    return require("matplotlib.pyplot", "gdmvs demo's figure")
+
+
 def _figure(
     path: Path, image: np.ndarray, depth: np.ndarray, gt: np.ndarray, abs_rel: float
 ) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover - depends on the environment
-        raise ImportError('gdmvs demo draws with matplotlib: pip install "gdmvs[io]"') from None
+    plt = _pyplot()
     err = np.abs(depth - gt) / gt
     lo, hi = np.percentile(gt, 1), np.percentile(gt, 99)
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.6), constrained_layout=True)
@@ -97,6 +100,8 @@ def run_demo(
     Returns:
         :class:`DemoResult`.
     """
+    _pyplot()  # the optional dependencies first, before any work
+    require("PIL.Image", "gdmvs demo's images")
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     scene = render_scene(seed, size[0], size[1], views)

@@ -224,20 +224,41 @@ def world_to_camera(camera_to_world: Tensor, axes: str = "opencv") -> Tensor:
     (docs/faq.md), so say which you have.
 
     Args:
-        camera_to_world: ``(*, 4, 4)`` or ``(*, 3, 4)``.
+        camera_to_world: ``(*, 4, 4)`` or ``(*, 3, 4)``, a tensor or anything
+            ``torch.as_tensor`` takes (a numpy array, nested lists); integers
+            become float32.
         axes: ``"opencv"`` or ``"opengl"`` (also Blender's camera axes).
 
     Returns:
-        ``(*, 4, 4)`` world-to-camera poses with OpenCV axes.
+        ``(*, 4, 4)`` world-to-camera poses with OpenCV axes, a tensor (of
+        the input's floating dtype, on its device).
+
+    Raises:
+        InputError: a shape other than ``(*, 4, 4)`` or ``(*, 3, 4)``, or
+            another ``axes``.
+        InputTypeError: something that is not a numeric array.
 
     Example:
         >>> c2w = torch.eye(4); c2w[2, 3] = -3.0  # OpenGL camera at z = -3, looking down -z
         >>> world_to_camera(c2w, "opengl")[:3, 3]
         tensor([ 0.,  0., -3.])
     """
+    from gdmvs.errors import InputError, InputTypeError
+
     if axes not in ("opencv", "opengl"):
-        raise ValueError(f"axes: expected 'opencv' or 'opengl', got {axes!r}")
+        raise InputError("axes", "'opencv' or 'opengl'", repr(axes))
     T = camera_to_world
+    if not isinstance(T, Tensor):
+        try:
+            T = torch.as_tensor(T)
+        except (TypeError, ValueError, RuntimeError):
+            raise InputTypeError(
+                "camera_to_world", "a tensor or numeric array", camera_to_world
+            ) from None
+    if not T.is_floating_point():
+        T = T.float()
+    if T.dim() < 2 or T.shape[-2:] not in ((4, 4), (3, 4)):
+        raise InputError("camera_to_world", "shape (*, 4, 4) or (*, 3, 4)", str(tuple(T.shape)))
     if T.shape[-2:] == (3, 4):
         bottom = torch.zeros(*T.shape[:-2], 1, 4, dtype=T.dtype, device=T.device)
         bottom[..., 0, 3] = 1.0

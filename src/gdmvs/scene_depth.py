@@ -294,6 +294,7 @@ def _predict_view(
     iters: tuple[int, int] | None,
     dtype: torch.dtype = torch.float32,
     refine: str | None = "patchmatch",
+    unusable: dict[int, str] | None = None,
 ) -> tuple[
     npt.NDArray[np.float32],
     npt.NDArray[np.float32],
@@ -303,20 +304,29 @@ def _predict_view(
     """Depth, confidence, "seen" and normals of one reference view at its image's resolution.
 
     Depth, confidence and "seen" are ``(H, W)``; normals ``(H, W, 3)`` in
-    refined runs, else ``None``.
+    refined runs, else ``None``. ``unusable`` (view -> reason), shared by the
+    views of one run, holds the sources found unreadable so far: each is
+    warned about once, the first time, and skipped without reading it again.
     """
+    unusable = {} if unusable is None else unusable
     ref_image = load_image(scene.image_paths[ref])
     _check_camera_fits(scene, ref, ref_image.shape[:2])
     h0, w0 = ref_image.shape[:2]
     size = _work_size(h0, w0, max_size)
     views, images, Ks = [], [], []
     for v in [ref, *scene.sources[ref]]:
+        if v in unusable:
+            continue
         try:
             img = ref_image if v == ref else load_image(scene.image_paths[v])
             _check_camera_fits(scene, v, img.shape[:2])
         except (SceneFormatError, OSError) as exc:
-            # A bad source costs this view one source, not its depth.
-            warnings.warn(f"{scene.names[ref]}: source skipped: {exc}", stacklevel=3)
+            # A bad source costs the views that use it one source, not their depth.
+            unusable[v] = str(exc)
+            warnings.warn(
+                f"{scene.names[v]}: skipped as a source of every view that uses it: {exc}",
+                stacklevel=3,
+            )
             continue
         # Sources of another size (COLMAP scenes mix cameras) are resized to the
         # reference's working size; K follows exactly.
@@ -558,10 +568,11 @@ def estimate_scene_depths(
         return written
 
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
+    unusable: dict[int, str] = {}  # sources that failed to load, warned about once
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
         try:
             depth, conf, seen, normals = _predict_view(
-                pred, scene, v, max_size, iters, dtype, refine
+                pred, scene, v, max_size, iters, dtype, refine, unusable
             )
         except (SceneFormatError, InputError, OSError) as exc:
             failed.append((scene.names[v], str(exc)))

@@ -107,6 +107,10 @@ class PlyWriter:
         rgb: every chunk has ``(N, 3)`` colours (uint8, or float in [0, 1]).
         normals: every chunk has ``(N, 3)`` normals.
 
+    Raises:
+        ImportError: without plyfile (``pip install "gdmvs[io]"``), at
+            construction.
+
     Example:
         >>> import tempfile
         >>> path = Path(tempfile.mkdtemp()) / "cloud.ply"
@@ -120,6 +124,7 @@ class PlyWriter:
     def __init__(
         self, path: str | os.PathLike[str], *, rgb: bool = False, normals: bool = False
     ) -> None:
+        _plyfile()  # needed at close: fail now, before the caller computes any vertex
         self.path = Path(path)
         self.rgb, self.normals = bool(rgb), bool(normals)
         self.count = 0
