@@ -376,6 +376,34 @@ def test_mvsnet_pair_naming_missing_view(tmp_path: Path) -> None:
     assert_names_file(exc, pair)
 
 
+def test_mvsnet_lenient_read_leaves_out_only_the_broken_views(tmp_path: Path) -> None:
+    _, poses, _ = _small_scene(tmp_path, n=5)
+    write_pair(
+        tmp_path / "pair.txt",
+        {0: [(2, 1.0), (9, 0.5), (1, 0.2)], 1: [(2, 1.0)], 2: [(3, 1.0), (0, 0.5)],
+         3: [(2, 1.0)], 4: [(3, 1.0)], 7: [(0, 1.0)]},
+    )  # fmt: skip
+    cam = tmp_path / "cams" / "00000002_cam.txt"
+    cam.unlink()
+    mv = read_mvsnet_scene(tmp_path, strict=False)
+    assert mv.view_ids == [0, 1, 3, 4]
+    np.testing.assert_array_equal(mv.poses, poses[[0, 1, 3, 4]])
+    # Sources that were view 2 or had no image are gone; the rest keep their order.
+    assert mv.sources == [[1], [], [], [2]]
+    assert mv.scores[0] == [0.2]
+    reasons = {str(f): r for f, r in mv.skipped}
+    assert "no cams file" in reasons[str(tmp_path / "images" / "00000002.png")]
+    assert [r for f, r in mv.skipped if f.name == "pair.txt"] == [
+        f"names view {v}, which has no image in {tmp_path / 'images'}" for v in (7, 9)
+    ]
+    scene = load_scene(tmp_path, strict=False)
+    assert scene.names == ["00000000.png", "00000001.png", "00000003.png", "00000004.png"]
+    assert len(scene.skipped) == 3 and scene.sources == [[1], [], [], [2]]
+    # Strict (the default) still refuses the scene, naming the first problem.
+    with pytest.raises(SceneFormatError, match="no cams file"):
+        load_scene(tmp_path)
+
+
 def test_mvsnet_missing_pair_and_malformed_cam(tmp_path: Path) -> None:
     _small_scene(tmp_path)
     cam = tmp_path / "cams" / "00000001_cam.txt"

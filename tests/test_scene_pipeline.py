@@ -25,6 +25,7 @@ from gdmvs.io import (
     load_scene,
     read_pfm,
     read_ply,
+    resize_with_intrinsics,
     save_image,
     write_colmap_text,
     write_mvsnet_scene,
@@ -280,6 +281,38 @@ def test_rerun_skips_finished_views(mvsnet_scene, tmp_path, weights, monkeypatch
     assert (out / "preview" / "00000001.png").read_bytes() == preview
 
 
+def test_changed_cameras_or_images_redo_the_views_that_use_them(
+    mvsnet_scene, tmp_path, weights, monkeypatch
+):
+    out = tmp_path / "out"
+    run_depth(mvsnet_scene, out, weights, num_src=1)
+    sources = load_scene(mvsnet_scene, num_src=1).sources
+    record = json.loads((out / "meta" / "00000002.json").read_text())
+    assert record["sources"] == [f"{sources[2][0]:08d}.png"] and len(record["inputs"]) == 64
+    calls = count_calls(monkeypatch)
+    assert run_depth(mvsnet_scene, out, weights, num_src=1) == [] and calls == []
+
+    # SfM ran again: view 3's camera moved. Its own depth and every view using it are redone.
+    cam = mvsnet_scene / "cams" / "00000003_cam.txt"
+    lines = cam.read_text().splitlines()
+    k = lines.index("extrinsic") + 1
+    row = lines[k].split()
+    row[3] = repr(float(row[3]) + 0.01)
+    lines[k] = " ".join(row)
+    cam.write_text("\n".join(lines) + "\n")
+    users = sorted({3} | {v for v in range(V) if 3 in sources[v]})
+    with pytest.warns(UserWarning, match=rf"{len(users)} view\(s\) redone: their cameras"):
+        redone = run_depth(mvsnet_scene, out, weights, num_src=1)
+    assert redone == [f"{v:08d}.png" for v in users]
+    # An edited image: the same.
+    image = mvsnet_scene / "images" / "00000000.png"
+    save_image(image, 255 - load_image(image))
+    users = sorted({0} | {v for v in range(V) if 0 in sources[v]})
+    with pytest.warns(UserWarning, match="00000000.png"):
+        assert run_depth(mvsnet_scene, out, weights, num_src=1) == [f"{v:08d}.png" for v in users]
+    assert run_depth(mvsnet_scene, out, weights, num_src=1) == []
+
+
 def test_other_settings_redo_the_views_and_overwrite_redoes_all(
     mvsnet_scene, tmp_path, weights, monkeypatch
 ):
@@ -350,6 +383,21 @@ def test_a_camera_that_does_not_fit_its_image_fails_that_view_only(
     assert sorted(view_key(n) for n in info.value.written) == written
 
 
+def test_an_image_of_another_size_than_its_colmap_camera_fails_that_view(tmp_path, synth, weights):
+    pytest.importorskip("pycolmap")
+    root = make_scene(tmp_path / "colmap", synth, "colmap")
+    image = root / "images" / "img_2.png"
+    h, w = round(0.8 * H), round(0.8 * W)  # shrunk, with the principal point still on it
+    small, _ = resize_with_intrinsics(load_image(image), np.eye(3), (h, w))
+    save_image(image, small)  # the model still says H x W
+    with pytest.raises(SceneDepthError) as info:
+        run_depth(root, tmp_path / "out", weights)
+    ((name, reason),) = info.value.failed
+    assert name == "img_2.png"
+    assert f"the image is {w}x{h} but its camera was calibrated on {W}x{H}" in reason
+    assert len(info.value.written) == V - 1
+
+
 def test_shards_cover_every_view_once(mvsnet_scene, tmp_path, weights, monkeypatch):
     out = tmp_path / "out"
     a = run_depth(mvsnet_scene, out, weights, shard=(0, 2))
@@ -417,15 +465,31 @@ def test_malformed_scene_gives_a_clear_error(
     args = ["depth", str(root), "--out", str(tmp_path / "out"), "--weights", str(weights)]
     code = main([*args, "--device", "cpu", "--iters", "1", "1", "--no-progress"])
     err = capsys.readouterr().err
-    if breaker is _break_image:
-        # One bad view does not abort the run: the rest are written, the exit code says so.
-        assert code == 1
-        assert err.startswith("gdmvs depth: 1 view(s) failed and were skipped")
+    if breaker is not _break_colmap_camera:
+        # One bad view (its image, its cams file, or pair.txt naming a view without an
+        # image) does not abort the run: the rest are written, the exit code says so.
+        assert code == 1, err
+        assert err.startswith("gdmvs depth: 1 view(s) failed and were skipped"), err
         assert culprit in err
         assert len(list((tmp_path / "out" / "depth").glob("*.pfm"))) == len(synth.images) - 1
+        if breaker is _break_pair:
+            assert "names view 4, which has no image" in err
+        if breaker is not _break_image:
+            return
         # Every other view uses it as a source: one warning, naming it, not one per view.
         skipped = [str(w.message) for w in recwarn if "as a source" in str(w.message)]
         assert len(skipped) == 1 and skipped[0].startswith(f"{culprit}: "), skipped
+        # A failed view does not cancel the COLMAP workspace of the others.
+        ws = tmp_path / "ws"
+        assert (
+            main([*args, "--iters", "1", "1", "--no-progress", "--colmap-workspace", str(ws)]) == 1
+        )
+        out, err = capsys.readouterr()
+        assert f"of {len(synth.images) - 1} views" in out
+        assert f"the workspace lacks the failed views: {culprit}" in err
+        assert "1 view(s) failed" in err
+        maps = sorted(p.name for p in (ws / "stereo" / "depth_maps").iterdir())
+        assert len(maps) == len(synth.images) - 1 and f"{culprit}.geometric.bin" not in maps
         return
     assert code == 2
     assert err.startswith("gdmvs depth: error: ")

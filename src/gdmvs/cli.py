@@ -128,34 +128,46 @@ def _cmd_depth(args: argparse.Namespace) -> int:
 
     from gdmvs.scene_depth import SceneDepthError, estimate_scene_depths, write_colmap_workspace
 
+    failure: SceneDepthError | None = None
     try:
-        written = estimate_scene_depths(
-            args.scene,
-            args.out,
-            format=args.format,
-            num_src=args.num_src,
-            max_size=args.max_size,
-            weights=args.weights,
-            device=args.device,
-            shard=args.shard,
-            progress=not args.no_progress,
-            iters=None if args.iters is None else (args.iters[0], args.iters[1]),
-            overwrite=args.overwrite,
-            dtype=getattr(torch, args.dtype),
-            refine=None if args.refine == "none" else args.refine,
-        )
+        try:
+            written = estimate_scene_depths(
+                args.scene,
+                args.out,
+                format=args.format,
+                num_src=args.num_src,
+                max_size=args.max_size,
+                weights=args.weights,
+                device=args.device,
+                shard=args.shard,
+                progress=not args.no_progress,
+                iters=None if args.iters is None else (args.iters[0], args.iters[1]),
+                overwrite=args.overwrite,
+                dtype=getattr(torch, args.dtype),
+                refine=None if args.refine == "none" else args.refine,
+            )
+        except SceneDepthError as e:
+            # The views that succeeded still make a workspace: a failed view must
+            # not silently cancel it.
+            failure, written = e, e.written
         if args.colmap_workspace:
-            write_colmap_workspace(
+            in_ws = write_colmap_workspace(
                 args.scene, args.out, args.colmap_workspace, min_confidence=args.min_confidence
             )
-            print(f"wrote a COLMAP dense workspace to {args.colmap_workspace}")
-    except SceneDepthError as e:
-        print(f"wrote {len(e.written)} depth maps to {Path(args.out) / 'depth'}")
-        print(f"gdmvs depth: {e}", file=sys.stderr)
-        return 1
+            print(
+                f"wrote a COLMAP dense workspace of {len(in_ws)} views to {args.colmap_workspace}"
+            )
+            if failure is not None:
+                missing = ", ".join(name for name, _ in failure.failed)
+                print(
+                    f"gdmvs depth: the workspace lacks the failed views: {missing}", file=sys.stderr
+                )
     except (OSError, ImportError) as e:
         raise _scene_errors(e) from e
     print(f"wrote {len(written)} depth maps to {Path(args.out) / 'depth'}")
+    if failure is not None:
+        print(f"gdmvs depth: {failure}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -274,8 +274,20 @@ def _to_size(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 
 
 def _check_camera_fits(scene: Scene, v: int, size: tuple[int, int]) -> None:
-    """The principal point must lie on the image: else image and camera do not belong together."""
+    """The image must be the camera's: of its recorded size, the principal point on it.
+
+    Raises:
+        SceneFormatError: naming the image and both sizes, or the principal point.
+    """
     h, w = size
+    if scene.sizes is not None and tuple(int(x) for x in scene.sizes[v]) != (h, w):
+        ch, cw = (int(x) for x in scene.sizes[v])
+        raise SceneFormatError(
+            scene.image_paths[v],
+            f"the image is {w}x{h} but its camera was calibrated on {cw}x{ch}: the "
+            "image was resized or cropped without its camera (resize it back, or "
+            "re-run the undistorter), or belongs to another camera",
+        )
     cx, cy = float(scene.K[v][0, 2]), float(scene.K[v][1, 2])
     if not (0.0 <= cx <= w - 1 and 0.0 <= cy <= h - 1):
         raise SceneFormatError(
@@ -401,6 +413,28 @@ def _weights_hash(model: GDPoseMVS) -> str:
     return h.hexdigest()
 
 
+def _inputs_digest(scene: Scene, ref: int) -> str:
+    """SHA-256 of what a view's depth depends on besides the settings.
+
+    The reference and its chosen sources, in order: their names, ``K`` and
+    poses (as float64 bytes) and the bytes of their image files. A re-run
+    redoes a view whose digest changed (new cameras after SfM ran again,
+    edited images, another view selection).
+    """
+    h = hashlib.sha256()
+    for v in [ref, *scene.sources[ref]]:
+        h.update(scene.names[v].encode() + b"\0")
+        h.update(np.ascontiguousarray(scene.K[v], np.float64).tobytes())
+        h.update(np.ascontiguousarray(scene.poses[v], np.float64).tobytes())
+        try:
+            with open(scene.image_paths[v], "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+        except OSError:
+            h.update(b"unreadable")  # the run itself reports it
+    return h.hexdigest()
+
+
 def _remove_stale_temporaries(out: Path, keys: list[str]) -> None:
     """Delete the temporary files a killed run left for these views (``atomic_write`` names)."""
     for folder in (DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR, NORMAL_DIR):
@@ -442,12 +476,17 @@ def estimate_scene_depths(
     uint8), ``out_dir/mask/<key>.png`` (255 where some source sees the
     pixel; the depth is 0 elsewhere) and ``out_dir/meta/<key>.json`` (the
     weights' SHA-256, ``max_size``, ``iters``, ``num_src``, ``dtype`` and ``refine`` that made
-    them), and, refined, ``out_dir/normal/<key>.pfm`` (unit normals in camera axes), with
+    them, the sources used and a SHA-256 of the view's inputs: the names, ``K``,
+    poses and image files of the reference and its sources), and, refined,
+    ``out_dir/normal/<key>.pfm`` (unit normals in camera axes), with
     ``<key>`` from
     :func:`view_key`. Views whose depth and confidence exist with a record of
-    the same settings are skipped, so an interrupted run resumes; other
-    settings redo them. Views without any source are skipped with a warning. A
-    view that fails is reported and skipped, and the call raises
+    the same settings and inputs are skipped, so an interrupted run resumes;
+    other settings redo them, and so do changed inputs (SfM run again,
+    images edited), with a warning that counts and names those views. Views
+    without any source are skipped with a warning. A view that fails (an
+    image that does not decode, or is not the size its COLMAP camera
+    records) is reported and skipped, and the call raises
     :class:`SceneDepthError` once the rest are written.
 
     Args:
@@ -521,7 +560,8 @@ def estimate_scene_depths(
         iters = (int(iters[0]), int(iters[1]))
     if refine not in REFINEMENTS:
         raise InputError("refine", "'patchmatch' or None", repr(refine))
-    scene = load_scene(scene_dir, format=format, num_src=num_src)
+    # Leniently: a view whose cams file is broken fails alone, after the others.
+    scene = load_scene(scene_dir, format=format, num_src=num_src, strict=False)
     keys = _scene_keys(scene)
     out = Path(out_dir)
     mine = shard_views(len(scene), shard)
@@ -529,7 +569,8 @@ def estimate_scene_depths(
     _remove_stale_temporaries(out, [keys[v] for v in mine])
 
     written: list[str] = []
-    failed: list[tuple[str, str]] = []
+    # The scene's broken views are reported once, by the first worker.
+    failed: list[tuple[str, str]] = list(scene.skipped) if rank == 0 else []
     runnable = []
     for v in mine:
         if scene.sources[v]:
@@ -540,7 +581,7 @@ def estimate_scene_depths(
                 stacklevel=2,
             )
     if not runnable:
-        return written
+        return _finished(written, failed)
 
     if device is None and model is None:
         device = _default_device()
@@ -554,18 +595,29 @@ def estimate_scene_depths(
         "refine": refine,
     }
     todo = []
+    inputs = {v: _inputs_digest(scene, v) for v in runnable}
+    changed: list[str] = []  # done before, with these settings, but other inputs
     for v in runnable:
         depth_path, conf_path, preview_path = _paths(out, keys[v])
         if not overwrite and depth_path.is_file() and conf_path.is_file():
             meta = _meta_path(out, keys[v])
-            recorded = json.loads(meta.read_text()).get("settings") if meta.is_file() else None
-            if recorded == sett:
-                if not preview_path.is_file():  # deleted by hand: cheap to redo
-                    save_image(preview_path, _preview(read_pfm(depth_path)))
-                continue
+            record = json.loads(meta.read_text()) if meta.is_file() else {}
+            if record.get("settings") == sett:
+                if record.get("inputs") == inputs[v]:
+                    if not preview_path.is_file():  # deleted by hand: cheap to redo
+                        save_image(preview_path, _preview(read_pfm(depth_path)))
+                    continue
+                changed.append(scene.names[v])
         todo.append(v)
+    if changed:
+        warnings.warn(
+            f"{len(changed)} view(s) redone: their cameras, images or sources changed "
+            f"since they were written ({', '.join(changed[:5])}"
+            f"{', ...' if len(changed) > 5 else ''})",
+            stacklevel=2,
+        )
     if not todo:
-        return written
+        return _finished(written, failed)
 
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     unusable: dict[int, str] = {}  # sources that failed to load, warned about once
@@ -582,7 +634,13 @@ def estimate_scene_depths(
         # Depth last: its presence (with the confidence and the record) marks the view as done.
         save_image(preview_path, _preview(depth))
         save_image(_mask_path(out, keys[v]), np.where(seen, 255, 0).astype(np.uint8))
-        record = {"image": scene.names[v], "gdmvs_version": __version__, "settings": sett}
+        record = {
+            "image": scene.names[v],
+            "gdmvs_version": __version__,
+            "settings": sett,
+            "sources": [scene.names[j] for j in scene.sources[v]],
+            "inputs": inputs[v],
+        }
         with atomic_write(_meta_path(out, keys[v])) as tmp:
             tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
         write_pfm(conf_path, conf)
@@ -593,6 +651,11 @@ def estimate_scene_depths(
             normal_path.unlink(missing_ok=True)  # not this run's: never mix runs
         write_pfm(depth_path, depth)
         written.append(scene.names[v])
+    return _finished(written, failed)
+
+
+def _finished(written: list[str], failed: list[tuple[str, str]]) -> list[str]:
+    """The views written, or :class:`SceneDepthError` when any failed."""
     if failed:
         raise SceneDepthError(written, failed)
     return written

@@ -34,7 +34,7 @@ import math
 import os
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +128,9 @@ class MVSNetScene:
             first (empty for a view ``pair.txt`` does not list as reference).
         scores: the matching ``pair.txt`` scores.
         pair_path: the ``pair.txt`` read.
+        skipped: ``(file, reason)`` of each view left out by a lenient read
+            (``strict=False``): an image without a readable cams file, or a
+            view ``pair.txt`` names that has no image. Empty when strict.
     """
 
     root: Path
@@ -140,6 +143,7 @@ class MVSNetScene:
     sources: list[list[int]]
     scores: list[list[float]]
     pair_path: Path
+    skipped: list[tuple[Path, str]] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.view_ids)
@@ -444,6 +448,7 @@ def read_mvsnet_scene(
     image_dir: str | None = None,
     cam_dir: str = "cams",
     pair_path: str | os.PathLike[str] | None = None,
+    strict: bool = True,
 ) -> MVSNetScene:
     """Read the cameras and view selection of an MVSNet-format scene folder.
 
@@ -457,6 +462,12 @@ def read_mvsnet_scene(
         cam_dir: the cams folder inside ``folder``.
         pair_path: the view-selection file; by default ``folder/pair.txt`` or,
             failing that, ``folder/cams/pair.txt`` (BlendedMVS).
+        strict: raise on a view that cannot be used; ``False`` leaves it
+            out instead and lists it in ``skipped`` (an image whose cams file
+            is missing or malformed; a ``pair.txt`` entry naming a view that
+            has no image, as a reference or as a source), so that one broken
+            view costs only itself. Errors of the scene as a whole (no images,
+            no or a malformed ``pair.txt``) raise either way.
 
     Returns:
         The scene, views sorted by id.
@@ -496,16 +507,26 @@ def read_mvsnet_scene(
         found[vid] = p
     if not found:
         raise SceneFormatError(img_root, "no images named like 00000000.jpg or 00000000.png")
-    view_ids = sorted(found)
-    image_paths = [found[v] for v in view_ids]
-    cam_paths = []
-    cams = []
-    for img in image_paths:
+    skipped: list[tuple[Path, str]] = []
+    view_ids, image_paths, cam_paths, cams = [], [], [], []
+    for vid in sorted(found):
+        img = found[vid]
         cam_path = root / cam_dir / f"{img.stem}_cam.txt"
-        if not cam_path.is_file():
-            raise SceneFormatError(cam_path, f"missing: the image {img} has no cams file")
+        try:
+            if not cam_path.is_file():
+                raise SceneFormatError(cam_path, f"missing: the image {img} has no cams file")
+            cam = read_cam(cam_path)
+        except SceneFormatError as exc:
+            if strict:
+                raise
+            skipped.append((img, str(exc)))
+            continue
+        view_ids.append(vid)
+        image_paths.append(img)
         cam_paths.append(cam_path)
-        cams.append(read_cam(cam_path))
+        cams.append(cam)
+    if not view_ids:
+        raise SceneFormatError(root / cam_dir, "no image has a usable cams file")
     if pair_path is None:
         options = [root / "pair.txt", root / cam_dir / "pair.txt"]
         pair_file = next((p for p in options if p.is_file()), options[0])
@@ -517,14 +538,24 @@ def read_mvsnet_scene(
     index = {v: i for i, v in enumerate(view_ids)}
     sources: list[list[int]] = [[] for _ in view_ids]
     scores: list[list[float]] = [[] for _ in view_ids]
+    missing: set[int] = set()
     for ref, srcs in pairs.items():
         for vid in [ref, *(s for s, _ in srcs)]:
-            if vid not in index:
-                raise SceneFormatError(
-                    pair_file, f"names view {vid}, which has no image in {img_root}"
-                )
-        sources[index[ref]] = [index[s] for s, _ in srcs]
-        scores[index[ref]] = [score for _, score in srcs]
+            if vid not in found:
+                if strict:
+                    raise SceneFormatError(
+                        pair_file, f"names view {vid}, which has no image in {img_root}"
+                    )
+                missing.add(vid)
+        if ref not in index:
+            continue
+        kept = [(s, score) for s, score in srcs if s in index]
+        sources[index[ref]] = [index[s] for s, _ in kept]
+        scores[index[ref]] = [score for _, score in kept]
+    skipped += [
+        (pair_file, f"names view {vid}, which has no image in {img_root}")
+        for vid in sorted(missing)
+    ]
     return MVSNetScene(
         root=root,
         view_ids=view_ids,
@@ -536,6 +567,7 @@ def read_mvsnet_scene(
         sources=sources,
         scores=scores,
         pair_path=pair_file,
+        skipped=skipped,
     )
 
 

@@ -7,7 +7,7 @@ reference at a time, so that memory stays bounded on large scenes.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -37,6 +37,12 @@ class Scene:
             pixel centres.
         poses: ``(V, 4, 4)`` float64 world-to-camera poses, OpenCV axes.
         sources: per view, its source view indices, best first (may be empty).
+        sizes: ``(V, 2)`` int64 ``(height, width)`` of the images the cameras
+            were calibrated on, where the format records them (COLMAP), else
+            ``None`` (MVSNet). A scene run refuses a view whose image has
+            another size.
+        skipped: ``(file, reason)`` of the views a lenient
+            :func:`load_scene` left out (``strict=False``); empty otherwise.
     """
 
     names: list[str]
@@ -44,6 +50,8 @@ class Scene:
     K: npt.NDArray[np.float64]
     poses: npt.NDArray[np.float64]
     sources: list[list[int]]
+    sizes: npt.NDArray[np.int64] | None = None
+    skipped: list[tuple[str, str]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n = len(self.names)
@@ -62,6 +70,12 @@ class Scene:
         for i, srcs in enumerate(self.sources):
             if any(not 0 <= j < n or j == i for j in srcs):
                 raise InputError("sources", f"indices in [0, {n}) other than {i}", str(srcs), i)
+        if self.sizes is not None:
+            sizes = np.array(self.sizes, dtype=np.int64)
+            if sizes.shape != (n, 2):
+                raise InputError("sizes", f"shape ({n}, 2) or None", str(sizes.shape))
+            sizes.flags.writeable = False
+            object.__setattr__(self, "sizes", sizes)
         K.flags.writeable = False
         poses.flags.writeable = False
         object.__setattr__(self, "K", K)
@@ -69,6 +83,7 @@ class Scene:
         object.__setattr__(self, "names", list(self.names))
         object.__setattr__(self, "image_paths", [Path(p) for p in self.image_paths])
         object.__setattr__(self, "sources", [list(s) for s in self.sources])
+        object.__setattr__(self, "skipped", [(str(f), str(r)) for f, r in self.skipped])
 
     def __len__(self) -> int:
         return len(self.names)
@@ -120,6 +135,7 @@ def load_scene(
     folder: str | os.PathLike[str],
     format: SceneFormat | None = None,
     num_src: int = 4,
+    strict: bool = True,
 ) -> Scene:
     """Load a scene's cameras and view selection (not its images).
 
@@ -135,6 +151,10 @@ def load_scene(
         folder: the scene folder.
         format: ``"mvsnet"`` or ``"colmap"``; ``None`` detects it.
         num_src: the most sources kept per view.
+        strict: raise on any view that cannot be used; ``False`` leaves out
+            an MVSNet view whose cams file is missing or malformed, and the
+            ``pair.txt`` entries naming views without an image, listing them
+            in ``Scene.skipped`` (see :func:`~gdmvs.io.mvsnet.read_mvsnet_scene`).
 
     Returns:
         The scene.
@@ -160,13 +180,14 @@ def load_scene(
         raise InputError("num_src", "an integer >= 1", repr(num_src))
     fmt = detect_format(folder) if format is None else format
     if fmt == "mvsnet":
-        mv = read_mvsnet_scene(folder)
+        mv = read_mvsnet_scene(folder, strict=strict)
         return Scene(
             names=[p.name for p in mv.image_paths],
             image_paths=mv.image_paths,
             K=mv.K,
             poses=mv.poses,
             sources=[s[:num_src] for s in mv.sources],
+            skipped=[(os.fspath(path), reason) for path, reason in mv.skipped],
         )
     if fmt == "colmap":
         model = read_colmap_model(folder)
@@ -192,5 +213,6 @@ def load_scene(
             K=model.K,
             poses=model.poses,
             sources=[[j for j, _ in s] for s in chosen],
+            sizes=model.sizes,
         )
     raise InputError("format", "'mvsnet', 'colmap' or None", repr(format))
