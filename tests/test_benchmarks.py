@@ -133,3 +133,15 @@ def test_heldout_breakdown_stage_errors_add_up_to_the_interior_score():
         bins = out["interior_by_stage_error"][stage].values()
         assert abs(sum(b["fraction"] for b in bins) - 1) < 1e-3
         assert abs(sum(b["fraction"] * b["delta_1.05"] for b in bins) - interior) < 2e-3
+
+
+def test_fusion_grid_scores_every_setting_and_stricter_keeps_fewer_points():
+    out = _run("fusion_grid.py", "--scenes", "1", "--refine", "none")
+    rows = {(r["min_consistent"], r["max_rel_depth"], r["max_reproj_px"]): r for r in out["rows"]}
+    assert len(rows) == 18 and out["scenes"] == 1
+    for (n, rel, px), r in rows.items():
+        assert 0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 and r["points"] >= 0
+        if n > 1:  # one more agreeing source can only remove points
+            assert r["points"] <= rows[(n - 1, rel, px)]["points"]
+        if px > 1:  # a looser round trip can only add them
+            assert r["points"] >= rows[(n, rel, 1.0)]["points"]

@@ -590,6 +590,8 @@ def test_fusing_ground_truth_depth_recovers_the_surface(scene, tmp_path, synth):
         cams.poses,
         dict(enumerate(cams.sources)),
         min_consistent=2,
+        max_reproj_px=2.0,  # fuse_scene's defaults, not gdmvs.fusion's classic ones
+        max_rel_depth=0.02,
         progress=False,
     )
     np.testing.assert_allclose(data["xyz"], whole.xyz, atol=1e-4)
@@ -895,6 +897,20 @@ def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth):
     # fusion's own 1% depth tolerance (depths here are about 4). With COLMAP's sparse
     # +0.5 principal point in the workspace, accuracy was 0.022 and precision 0.05.
     assert m["accuracy"] < 0.01 and m["precision"] > 0.7
+
+    # COLMAP's Poisson mesher runs on it. Its default trim (10) left no face of a
+    # 12,000-point cloud of 8 views, so the docs (and this test) use 5 (docs/quickstart.md).
+    mesh = tmp_path / "meshed-poisson.ply"
+    cmd = [colmap, "poisson_mesher", "--input_path", str(fused), "--output_path", str(mesh)]
+    cmd += ["--PoissonMeshing.trim", "5", "--PoissonMeshing.depth", "8"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    ply = read_ply(mesh)
+    assert len(ply["xyz"]) > 500
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(_world_points(synth, 1)).query(ply["xyz"])
+    assert np.median(dist) < 0.05  # on the true surface (depths about 4), up to smoothing
 
 
 @pytest.mark.slow

@@ -300,9 +300,10 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     s.add_argument("--out", required=True, help="output .ply")
     s.add_argument("--format", choices=["mvsnet", "colmap"], help="default: detected")
     s.add_argument("--num-src", type=int, default=10, help="sources checked per view")
-    s.add_argument("--min-consistent", type=int, default=3)
-    s.add_argument("--max-reproj-px", type=float, default=1.0)
-    s.add_argument("--max-rel-depth", type=float, default=0.01)
+    # Chosen on the held-out scenes (benchmarks/fusion_grid.py, docs/performance.md).
+    s.add_argument("--min-consistent", type=int, default=2, help="sources that must agree")
+    s.add_argument("--max-reproj-px", type=float, default=2.0, help="round-trip distance, px")
+    s.add_argument("--max-rel-depth", type=float, default=0.02, help="relative depth agreement")
     s.add_argument("--min-confidence", type=float, help="keep confidence above this")
     s.add_argument("--normals", action="store_true", help="estimate and write normals")
     s.add_argument("--no-progress", action="store_true")

@@ -863,9 +863,9 @@ def fuse_scene(
     *,
     format: SceneFormat | None = None,
     num_src: int = 10,
-    min_consistent: int = 3,
-    max_reproj_px: float = 1.0,
-    max_rel_depth: float = 0.01,
+    min_consistent: int = 2,
+    max_reproj_px: float = 2.0,
+    max_rel_depth: float = 0.02,
     min_confidence: float | None = None,
     normals: bool = False,
     progress: bool = True,
@@ -891,7 +891,11 @@ def fuse_scene(
         num_src: the most sources each depth map is checked against.
         min_consistent: least number of consistent sources per kept pixel.
         max_reproj_px: largest round-trip distance in pixels (exclusive).
-        max_rel_depth: largest relative depth difference (exclusive).
+        max_rel_depth: largest relative depth difference (exclusive). The
+            defaults (2, 2 px, 2%) were chosen for gdmvs's refined depth on
+            the held-out scenes (``benchmarks/fusion_grid.py``, the table in
+            docs/performance.md); ``gdmvs.fusion``'s own defaults (3, 1 px,
+            1%) are the classic ones, for depth as precise as ground truth.
         min_confidence: keep only pixels with confidence above it; needs a
             ``confidence/`` folder beside the depth maps.
         normals: estimate and write normals.
