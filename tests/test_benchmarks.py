@@ -145,3 +145,14 @@ def test_fusion_grid_scores_every_setting_and_stricter_keeps_fewer_points():
             assert r["points"] <= rows[(n - 1, rel, px)]["points"]
         if px > 1:  # a looser round trip can only add them
             assert r["points"] >= rows[(n, rel, 1.0)]["points"]
+
+
+def test_weak_source_benchmark_shows_a_source_beside_the_reference_hurting():
+    out = _run("weak_source.py", "--scenes", "1", "--ratios", "0.001", "0.1")
+    rows = out["abs_rel"]
+    assert set(rows) == {"as rendered", "0.001", "0.1"}
+    # The rendered scene's sources are kept in full, so "without" is the same in every row.
+    assert len({r["without"] for r in rows.values()}) == 1
+    # A source a thousandth of the baseline away ruins the depth; at a tenth it does not.
+    assert rows["0.001"]["network"] > 2 * rows["0.001"]["without"]
+    assert rows["0.1"]["network"] < 1.1 * rows["0.1"]["without"]

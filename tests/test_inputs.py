@@ -156,6 +156,25 @@ def test_a_weak_source_is_dropped_with_a_warning(net):
     torch.testing.assert_close(got, want, rtol=1e-5, atol=0)
 
 
+def test_a_source_just_under_the_weak_baseline_is_dropped_and_one_over_is_kept(net):
+    from gdmvs.api import WEAK_BASELINE
+
+    images, K, poses = scene(4)
+    C = G.camera_centers(poses.double())
+    longest = float((C[1:3] - C[:1]).norm(dim=-1).max())  # of the sources left in place
+    for factor, dropped in ((0.9, True), (1.1, False)):
+        near = poses.clone().double()
+        # Source 2 moved beside the reference, `factor` x the threshold away.
+        centre = C[0] + near[0, 0, :3] * factor * WEAK_BASELINE * longest
+        near[3] = near[0]
+        near[3, :3, 3] = -near[0, :3, :3] @ centre
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            estimate_depth(images[0], images[1:], K, near, model=net, refine=None)
+        said = [str(w.message) for w in caught if "dropping source" in str(w.message)]
+        assert bool(said) == dropped, (factor, said)
+
+
 def test_every_source_at_zero_baseline_is_a_clear_error():
     images, K, _ = scene(3)
     same = torch.eye(4).repeat(3, 1, 1)

@@ -28,6 +28,7 @@ from gdmvs.weights import load_model
 __all__ = [
     "MIN_IMAGE_SIZE",
     "REFINEMENTS",
+    "WEAK_BASELINE",
     "ZERO_BASELINE",
     "DepthPredictor",
     "DepthResult",
@@ -340,17 +341,28 @@ def _check_poses(P: Tensor) -> None:
             )
 
 
-ZERO_BASELINE = 1e-3
-"""A source whose baseline is below this fraction of the largest is dropped."""
+WEAK_BASELINE = 0.05
+"""A source whose baseline is below this fraction of the largest is dropped.
+
+Measured on 3 held-out scenes with source 4 rendered beside the reference
+at a fraction ``r`` of the longest baseline (issue 18): the network's AbsRel
+was 0.40 (r = 1e-3), 0.57 (2e-3), 0.39 (5e-3), 0.21 (1e-2), 0.123 (2e-2),
+0.108 (5e-2) and 0.101 (0.1) against 0.108 without that source; refined
+0.35, 0.37, 0.24, 0.15, 0.105, 0.099, 0.101. Below 5% such a source costs
+more than it brings (docs/api.md)."""
+
+ZERO_BASELINE = WEAK_BASELINE
+"""The former name of :data:`WEAK_BASELINE` (1e-3 until this release), kept for old imports."""
 
 
 def _useful_sources(P: Tensor) -> list[int]:
     """Indices (1-based views) of the sources that add depth information.
 
     Baselines are judged relative to the rig, never by an exact zero: a
-    source whose baseline is below :data:`ZERO_BASELINE` times the largest in
-    its batch item is dropped with a warning (its matches carry a thousandth of
-    the depth resolution, and at 1e-12 only rounding). Poses are float64 and
+    source whose baseline is below :data:`WEAK_BASELINE` times the largest in
+    its batch item is dropped with a warning (its matches carry a twentieth of
+    the depth resolution or less, and the network's depth was measured worse
+    with such a source than without it). Poses are float64 and
     already expressed in the reference camera's frame (see ``prepare_inputs``),
     so a large world offset does not swamp a small baseline.
 
@@ -370,7 +382,7 @@ def _useful_sources(P: Tensor) -> list[int]:
             "every source at zero baseline"
             + (f" in batch item {int(dead.nonzero()[0])}" if P.shape[0] > 1 else ""),
         )
-    weak = baselines < ZERO_BASELINE * longest  # (B, S)
+    weak = baselines < WEAK_BASELINE * longest  # (B, S)
     keep = [v + 1 for v in range(P.shape[1] - 1) if not bool(weak[:, v].all())]
     weak_kept = weak[:, [k - 1 for k in keep]]  # weak in some batch items only
     if bool(weak_kept.any()):
@@ -384,7 +396,7 @@ def _useful_sources(P: Tensor) -> list[int]:
     if dropped:
         warnings.warn(
             f"gdmvs: dropping source(s) {[v - 1 for v in dropped]}: baseline below "
-            f"{ZERO_BASELINE:g} x the longest, so they add no depth information",
+            f"{WEAK_BASELINE:g} x the longest, where a source costs more depth than it adds",
             stacklevel=4,
         )
     return keep
