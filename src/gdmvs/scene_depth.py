@@ -413,25 +413,35 @@ def _weights_hash(model: GDPoseMVS) -> str:
     return h.hexdigest()
 
 
-def _inputs_digest(scene: Scene, ref: int) -> str:
+def _file_digest(path: Path) -> bytes:
+    """SHA-256 of a file's bytes (``b"unreadable"`` if it cannot be read: the run reports it)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return b"unreadable"
+    return h.digest()
+
+
+def _inputs_digest(scene: Scene, ref: int, files: dict[int, bytes]) -> str:
     """SHA-256 of what a view's depth depends on besides the settings.
 
     The reference and its chosen sources, in order: their names, ``K`` and
-    poses (as float64 bytes) and the bytes of their image files. A re-run
-    redoes a view whose digest changed (new cameras after SfM ran again,
-    edited images, another view selection).
+    poses (as float64 bytes) and their image files' digests (``files``, view
+    -> :func:`_file_digest`, so that each image is read once per run however
+    many views use it). A re-run redoes a view whose digest changed (new
+    cameras after SfM ran again, edited images, another view selection).
     """
     h = hashlib.sha256()
     for v in [ref, *scene.sources[ref]]:
         h.update(scene.names[v].encode() + b"\0")
         h.update(np.ascontiguousarray(scene.K[v], np.float64).tobytes())
         h.update(np.ascontiguousarray(scene.poses[v], np.float64).tobytes())
-        try:
-            with open(scene.image_paths[v], "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-        except OSError:
-            h.update(b"unreadable")  # the run itself reports it
+        if v not in files:
+            files[v] = _file_digest(scene.image_paths[v])
+        h.update(files[v])
     return h.hexdigest()
 
 
@@ -595,7 +605,8 @@ def estimate_scene_depths(
         "refine": refine,
     }
     todo = []
-    inputs = {v: _inputs_digest(scene, v) for v in runnable}
+    file_digests: dict[int, bytes] = {}
+    inputs = {v: _inputs_digest(scene, v, file_digests) for v in runnable}
     changed: list[str] = []  # done before, with these settings, but other inputs
     for v in runnable:
         depth_path, conf_path, preview_path = _paths(out, keys[v])

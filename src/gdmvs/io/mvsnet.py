@@ -538,24 +538,23 @@ def read_mvsnet_scene(
     index = {v: i for i, v in enumerate(view_ids)}
     sources: list[list[int]] = [[] for _ in view_ids]
     scores: list[list[float]] = [[] for _ in view_ids]
+
+    def no_image(vid: int) -> str:
+        return f"names view {vid}, which has no image in {img_root}"
+
     missing: set[int] = set()
     for ref, srcs in pairs.items():
         for vid in [ref, *(s for s, _ in srcs)]:
             if vid not in found:
                 if strict:
-                    raise SceneFormatError(
-                        pair_file, f"names view {vid}, which has no image in {img_root}"
-                    )
+                    raise SceneFormatError(pair_file, no_image(vid))
                 missing.add(vid)
         if ref not in index:
             continue
         kept = [(s, score) for s, score in srcs if s in index]
         sources[index[ref]] = [index[s] for s, _ in kept]
         scores[index[ref]] = [score for _, score in kept]
-    skipped += [
-        (pair_file, f"names view {vid}, which has no image in {img_root}")
-        for vid in sorted(missing)
-    ]
+    skipped += [(pair_file, no_image(vid)) for vid in sorted(missing)]
     return MVSNetScene(
         root=root,
         view_ids=view_ids,
