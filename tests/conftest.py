@@ -6,6 +6,7 @@ process; `pytest -n 2` (pytest-xdist) uses both cores instead.
 """
 
 import os
+import shutil
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
@@ -25,3 +26,17 @@ def tiny_eval_net() -> GDPoseMVS:
     """The tiny test network, seeded and in eval mode (one per test module)."""
     torch.manual_seed(0)
     return GDPoseMVS(TINY).eval()
+
+
+@pytest.fixture
+def colmap() -> str:
+    """Path of the ``colmap`` program: skip without it, fail if ``GDMVS_REQUIRE_COLMAP=1``.
+
+    ``.ci/run`` installs COLMAP and sets the variable, so CI runs these tests.
+    """
+    path = shutil.which("colmap")
+    if path is None:
+        if os.environ.get("GDMVS_REQUIRE_COLMAP") == "1":
+            pytest.fail("GDMVS_REQUIRE_COLMAP=1 but the colmap program is not on PATH")
+        pytest.skip("the colmap program is not installed")
+    return path

@@ -17,6 +17,7 @@ from kornia.geometry.epipolar import (
 )
 
 from gdmvs import geometry as G
+from gdmvs.errors import InputError
 
 H, W = 48, 64
 
@@ -423,3 +424,82 @@ def test_point_rays_are_unit_and_consistent():
     C_ref = -(C[:3, :3].T @ C[:3, 3])
     expect = (X - C_ref) / (X - C_ref).norm(dim=-1, keepdim=True)
     assert torch.allclose(ri, expect)
+
+
+def _plane_depth(normal: np.ndarray, offset: float, K: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Brute-force z-depth of the plane ``normal . X = offset`` seen by camera K (float64)."""
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # z = 1
+    return offset / (rays @ normal)
+
+
+def _angles_deg(a: torch.Tensor, b: np.ndarray) -> np.ndarray:
+    cos = np.clip((a.double().numpy() * b).sum(-1), -1, 1)
+    return np.degrees(np.arccos(cos))
+
+
+def test_smallest_eigenvector_closed_form_matches_eigh():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(500, 3, 3))
+    C = A @ A.transpose(0, 2, 1)
+    C[:100] *= np.array([1.0, 1.0, 1e-7])[None, :, None] * np.array([1.0, 1.0, 1e-7])[None]  # flat
+    C[100:110] = np.diag([3.0, 2.0, 1.0])  # already diagonal
+    evals, evecs = np.linalg.eigh(C)
+    c = torch.from_numpy(C)
+    tri = torch.stack([c[:, 0, 0], c[:, 0, 1], c[:, 0, 2], c[:, 1, 1], c[:, 1, 2], c[:, 2, 2]])
+    got_vals, got_vec = G._smallest_eigenvector_sym3(tri)
+    np.testing.assert_allclose(got_vals.T.numpy(), evals, atol=1e-9 * np.abs(evals).max())
+    np.testing.assert_allclose(np.abs((got_vec.numpy() * evecs[..., 0]).sum(-1)), 1.0, atol=1e-9)
+
+
+def test_plane_fit_normals_recover_a_noisy_slanted_plane():
+    rng = np.random.default_rng(4)
+    K = np.array([[80.0, 0, 31.5], [0, 80, 23.5], [0, 0, 1]])
+    normal = np.array([0.4, -0.3, -1.0])
+    normal /= np.linalg.norm(normal)
+    depth = _plane_depth(normal, -3.0, K, H, W)  # facing the camera: n . ray < 0
+    noisy = depth * (1 + 0.01 * rng.normal(size=depth.shape))
+    fit = G.plane_fit_normals(torch.from_numpy(noisy), torch.from_numpy(K))
+    diff = G.depth_normals(torch.from_numpy(noisy), torch.from_numpy(K))
+    assert fit.shape == (H, W, 3) and fit.dtype == torch.float64
+    inner = (slice(10, -10), slice(10, -10))
+    err_fit, err_diff = _angles_deg(fit[inner], normal), _angles_deg(diff[inner], normal)
+    assert np.median(err_fit) < 3.0, np.median(err_fit)  # the window averages the noise
+    assert np.median(err_diff) > 5 * np.median(err_fit)  # central differences do not
+    exact = G.plane_fit_normals(torch.from_numpy(depth), torch.from_numpy(K))
+    assert _angles_deg(exact, normal).max() < 1e-4  # no noise: the plane itself, edges included
+
+
+def test_plane_fit_normals_keep_each_side_of_a_depth_edge():
+    K = np.array([[80.0, 0, 31.5], [0, 80, 23.5], [0, 0, 1]])
+    slant = np.array([0.5, 0.0, -1.0]) / np.linalg.norm([0.5, 0.0, -1.0])
+    depth = np.where(
+        np.arange(W)[None, :] < W // 2,
+        np.full((H, W), 2.0),
+        _plane_depth(slant, -2.0 * 3, K, H, W),  # far behind, slanted
+    )
+    fit = G.plane_fit_normals(torch.from_numpy(depth), torch.from_numpy(K))
+    left, right = fit[:, : W // 2], fit[:, W // 2 :]
+    assert _angles_deg(left, np.array([0.0, 0.0, -1.0])).max() < 1e-6
+    assert _angles_deg(right, slant).max() < 1e-4
+    diff = G.depth_normals(torch.from_numpy(depth), torch.from_numpy(K))
+    assert _angles_deg(diff[:, W // 2 - 1 : W // 2 + 1], slant).min() > 10  # blends the edge
+
+
+def test_plane_fit_normals_scale_rows_and_invalid_pixels():
+    rng = np.random.default_rng(5)
+    K = torch.tensor([[60.0, 0, 31.5], [0, 60, 23.5], [0, 0, 1]], dtype=torch.float64)
+    depth = torch.from_numpy(2 + rng.uniform(0, 0.05, size=(H, W)))
+    depth[5:9, 20:30] = 0  # unknown
+    depth[30, 40] = float("nan")  # not a depth: treated as unknown
+    base = G.plane_fit_normals(depth, K)
+    assert torch.isfinite(base).all()
+    assert torch.allclose(base.norm(dim=-1), torch.ones(H, W, dtype=torch.float64))
+    torch.testing.assert_close(G.plane_fit_normals(depth * 1e3, K), base, atol=1e-9, rtol=0)
+    assert torch.equal(G.plane_fit_normals(depth, K, rows=7), base)
+    assert G.plane_fit_normals(depth.float(), K.float()).dtype == torch.float32
+    for bad in ({"window": 4}, {"window": 1}, {"step": 0}, {"rows": 0}, {"max_rel_depth": 0.0}):
+        with pytest.raises(InputError, match=next(iter(bad))):
+            G.plane_fit_normals(depth, K, **bad)
+    with pytest.raises(InputError, match="depth"):
+        G.plane_fit_normals(depth[None], K)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import builtins
-import shutil
 import subprocess
 from pathlib import Path
 from types import SimpleNamespace
@@ -871,14 +870,13 @@ def test_write_colmap_model_without_pycolmap(tmp_path: Path, monkeypatch) -> Non
     )
 
 
-@pytest.mark.skipif(shutil.which("colmap") is None, reason="the colmap program is not installed")
-def test_colmap_program_reads_the_binary_model(tmp_path: Path) -> None:
+def test_colmap_program_reads_the_binary_model(tmp_path: Path, colmap: str) -> None:
     truth = _colmap_scene(tmp_path / "unused")
     write_colmap_model(tmp_path / "bin", truth["names"], truth["K"], truth["poses"], truth["X"],
                        image_size=(48, 64), binary=True)  # fmt: skip
     (tmp_path / "txt").mkdir()
     subprocess.run(
-        ["colmap", "model_converter", "--input_path", str(tmp_path / "bin"),
+        [colmap, "model_converter", "--input_path", str(tmp_path / "bin"),
          "--output_path", str(tmp_path / "txt"), "--output_type", "TXT"],
         check=True, capture_output=True, timeout=120,
     )  # fmt: skip

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -828,7 +827,7 @@ def test_colmap_arrays_round_trip_in_colmaps_layout(tmp_path):
     np.testing.assert_array_equal(read_colmap_array(tmp_path / "d.bin"), a[..., 0])
 
 
-def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth):
+def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth, colmap):
     from gdmvs.io import read_colmap_model
     from gdmvs.scene_depth import read_colmap_array, write_colmap_workspace
 
@@ -866,9 +865,6 @@ def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth):
     np.testing.assert_allclose(model.poses, synth.poses.double().numpy(), atol=1e-5)
     assert (ws / "stereo" / "fusion.cfg").read_text().split() == names
 
-    colmap = shutil.which("colmap")
-    if colmap is None:
-        pytest.skip("the colmap program is not installed: the fusion half is not run")
     fused = tmp_path / "fused.ply"
     run = subprocess.run(
         [
@@ -913,94 +909,105 @@ def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth):
     assert np.median(dist) < 0.05  # on the true surface (depths about 4), up to smoothing
 
 
+def _stereo_fusion(colmap: str, ws: Path, ply: Path) -> np.ndarray:
+    """``colmap stereo_fusion`` with COLMAP's defaults on a workspace; the fused points."""
+    cmd = [colmap, "stereo_fusion", "--workspace_path", str(ws), "--workspace_format", "COLMAP"]
+    cmd += ["--input_type", "geometric", "--output_path", str(ply)]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return read_ply(ply)["xyz"]
+
+
 @pytest.mark.slow
-def test_from_photos_to_a_cloud_through_colmap_sfm(tmp_path):
-    """The quickstart's path: COLMAP SfM on the CPU, undistortion, gdmvs depth, gdmvs fuse."""
-    colmap = shutil.which("colmap")
-    if colmap is None:
-        pytest.skip("the colmap program is not installed")
+def test_colmap_stereo_fusion_keeps_the_network_depth_with_plane_fit_normals(tmp_path, colmap):
+    """The network's own depth (bundled weights, no refinement) through COLMAP's fusion.
+
+    With normals from central differences of that depth, COLMAP's 10 degree normal
+    check kept 602 points of this scene; the plane-fit normals keep about 5,500
+    (docs/design.md#normals-for-colmap).
+    """
+    from gdmvs.geometry import depth_normals
+    from gdmvs.scene_depth import read_colmap_array, write_colmap_array, write_colmap_workspace
+
     s = render_scene(11, 240, 320, num_views=8, rig="ring", photo_textures=True)
-    photos = tmp_path / "photos"
+    scene_dir = tmp_path / "scene"
+    write_mvsnet_scene(scene_dir, _images(s), s.K.double().numpy(), s.poses.double().numpy())
+    out = tmp_path / "out"
+    estimate_scene_depths(scene_dir, out, refine=None, progress=False)
+    assert not (out / "normal").exists()  # the network writes no normals: they are derived
+    ws = tmp_path / "ws"
+    names = write_colmap_workspace(scene_dir, out, ws)
+    cloud = _stereo_fusion(colmap, ws, tmp_path / "fused.ply")
+    m = pointcloud_metrics(cloud, _world_points(s, 4), threshold=0.01 * float(s.depths.mean()))
+    assert len(cloud) > 4000 and m["precision"] > 0.8, (len(cloud), m)
+    # The same depth with central-difference normals: COLMAP keeps a fraction.
+    for v, name in enumerate(names):
+        d = read_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin")
+        n = depth_normals(torch.from_numpy(d.astype(np.float64)), s.K[v].double()).numpy()
+        write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", n)
+    assert len(_stereo_fusion(colmap, ws, tmp_path / "plain.ply")) < len(cloud) / 3
+
+
+def _quickstart_sfm_commands() -> list[str]:
+    """The photos-to-cloud block of docs/quickstart.md, minus its install line."""
+    text = (Path(__file__).parents[1] / "docs" / "quickstart.md").read_text()
+    section = text[text.index("## From your photos to a point cloud") :]
+    start = section.index("```bash\n") + len("```bash\n")
+    block = section[start : section.index("\n```", start)]
+    return [line for line in block.splitlines() if line.strip() and not line.startswith("pip ")]
+
+
+def _similarity(A: np.ndarray, B: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """The least-squares similarity ``B ~ s R A + t`` of two (N, 3) point sets (Umeyama)."""
+    a, b = A - A.mean(0), B - B.mean(0)
+    U, S, Vt = np.linalg.svd(b.T @ a / len(A))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (a**2).sum(1).mean())
+    return s, R, B.mean(0) - s * R @ A.mean(0)
+
+
+@pytest.mark.slow
+def test_from_photos_to_a_cloud_through_colmap_sfm(tmp_path, colmap):
+    """docs/quickstart.md's photos-to-cloud commands, verbatim, on photos of one camera."""
+    commands = _quickstart_sfm_commands()
+    assert [c.split()[:2] for c in commands] == [
+        ["colmap", "feature_extractor"], ["colmap", "exhaustive_matcher"], ["mkdir", "sparse"],
+        ["colmap", "image_undistorter"], ["gdmvs", "depth"], ["gdmvs", "fuse"],
+    ]  # fmt: skip
+    # One camera at one zoom, as the command's --ImageReader.single_camera 1 says. With the
+    # ring's per-view intrinsics instead, the cameras' centres were 5.0% of the rig's
+    # extent off after alignment; with one camera 0.57%.
+    s = render_scene(11, 240, 320, num_views=8, rig="ring", photo_textures=True, one_camera=True)
     for v in range(8):
-        save_image(photos / f"img_{v}.png", _images(s)[v])
-    env = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
-    db, sparse, dense = tmp_path / "db.db", tmp_path / "sparse", tmp_path / "dense"
-    sparse.mkdir()
-    steps = [
-        [
-            "feature_extractor",
-            "--database_path",
-            db,
-            "--image_path",
-            photos,
-            "--ImageReader.single_camera",
-            "1",
-            "--ImageReader.camera_model",
-            "PINHOLE",  # rendered images have no distortion, so undistortion keeps their size
-            "--SiftExtraction.use_gpu",
-            "0",
-            "--SiftExtraction.num_threads",
-            "1",
-        ],
-        [
-            "exhaustive_matcher",
-            "--database_path",
-            db,
-            "--SiftMatching.use_gpu",
-            "0",
-            "--SiftMatching.num_threads",
-            "1",
-        ],
-        [
-            "mapper",
-            "--database_path",
-            db,
-            "--image_path",
-            photos,
-            "--output_path",
-            sparse,
-            "--Mapper.num_threads",
-            "1",
-        ],
-        [
-            "image_undistorter",
-            "--image_path",
-            photos,
-            "--input_path",
-            sparse / "0",
-            "--output_path",
-            dense,
-            "--output_type",
-            "COLMAP",
-        ],
-    ]
-    for step in steps:
-        run = subprocess.run([colmap, *map(str, step)], capture_output=True, text=True, env=env)
-        assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
-    out = tmp_path / "gdmvs"
-    assert main(["depth", str(dense), "--out", str(out), "--device", "cpu", "--no-progress"]) == 0
-    assert (
-        main(["fuse", str(dense), str(out), "--out", str(tmp_path / "cloud.ply"), "--no-progress"])
-        == 0
-    )
+        save_image(tmp_path / "photos" / f"img_{v}.png", _images(s)[v])
+    path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+    env = {**os.environ, "QT_QPA_PLATFORM": "offscreen", "PATH": path}
+    for command in commands:
+        run = subprocess.run(
+            ["bash", "-ec", command], cwd=tmp_path, env=env, capture_output=True, text=True
+        )
+        assert run.returncode == 0, command + run.stdout[-2000:] + run.stderr[-2000:]
     assert len(read_ply(tmp_path / "cloud.ply")["xyz"]) > 1000
-    # SfM fixes the scene up to a similarity: align one global scale, then compare.
-    names = load_scene(dense).names
-    ratios, preds, gts = [], [], []
-    for name in names:
-        v = int(name.split("_")[1].split(".")[0])
-        pred = read_pfm(out / "depth" / f"{view_key(name)}.pfm")
-        if pred.shape != (240, 320):
-            continue  # the undistorter may crop; skip such views
-        gt = s.depths[v].numpy()
-        ok = pred > 0
-        preds.append(pred[ok])
-        gts.append(gt[ok])
-        ratios.append(np.median(gt[ok] / pred[ok]))
-    assert len(ratios) >= 6
-    scale = float(np.median(ratios))
-    rel = np.abs(scale * np.concatenate(preds) / np.concatenate(gts) - 1)
-    # SfM's cameras carry their own errors (one shared camera for views rendered with
-    # slightly different intrinsics), so this checks the path, loosely: the bundled
-    # weights give 0.124 with single-threaded COLMAP (once 0.26 with its default threads).
-    assert np.median(rel) < 0.35, np.median(rel)
+
+    model = load_scene(tmp_path / "dense")
+    views = [int(name.split("_")[1].split(".")[0]) for name in model.names]
+    assert sorted(views) == list(range(8))  # every photo registered
+    P = s.poses.double().numpy()
+    true_centres = np.stack([-P[v, :3, :3].T @ P[v, :3, 3] for v in views])
+    centres = np.stack([-T[:3, :3].T @ T[:3, 3] for T in np.asarray(model.poses, np.float64)])
+    extent = np.linalg.norm(true_centres.max(0) - true_centres.min(0))
+    scale, R, t = _similarity(centres, true_centres)
+    residual = np.sqrt(((scale * centres @ R.T + t - true_centres) ** 2).sum(1).mean())
+    assert residual < 0.02 * extent, residual / extent
+
+    # The fused cloud, moved by that similarity into the true frame, lies on the surface.
+    cloud = scale * read_ply(tmp_path / "cloud.ply")["xyz"].astype(np.float64) @ R.T + t
+    # Measured: median distance 1.4% of the mean depth, precision 0.90 within 5% (0.59-0.63
+    # within 2%: SfM's cameras are 0.6% of the rig off, and the undistorter resamples).
+    from scipy.spatial import cKDTree
+
+    mean_depth = float(s.depths.mean())
+    dist, _ = cKDTree(_world_points(s, 2)).query(cloud)
+    assert np.median(dist) < 0.03 * mean_depth, np.median(dist) / mean_depth
+    assert np.mean(dist < 0.05 * mean_depth) > 0.8

@@ -445,6 +445,20 @@ def test_photo_textures_keep_geometry_and_stay_consistent_across_views() -> None
         assert float((ref[tight] - col_src[tight]).abs().median()) < 0.12, seed
 
 
+def test_one_camera_shares_view_0s_intrinsics_and_keeps_the_rest() -> None:
+    for seed in SEEDS[:3]:
+        plain = render_scene(seed, H, W, 4)
+        one = render_scene(seed, H, W, 4, one_camera=True)
+        assert not torch.equal(plain.K[1:], plain.K[:1].expand(3, 3, 3))  # they differ by default
+        assert torch.equal(one.K, plain.K[:1].expand(4, 3, 3))
+        assert torch.equal(one.poses, plain.poses) and one.scale == plain.scale
+        assert torch.equal(one.images[0], plain.images[0]) and torch.equal(
+            one.depths[0], plain.depths[0]
+        )
+        c = consistency(one, 1)  # the other views are rendered with the shared camera
+        assert float(c["rel"][c["visible"]].median()) < 1e-4, seed
+
+
 def test_augmentation_is_per_view_seeded_and_leaves_geometry() -> None:
     pytest.importorskip("kornia")
     plain = SyntheticDataset(4, H, W, 3)

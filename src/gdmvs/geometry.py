@@ -43,6 +43,7 @@ __all__ = [
     "lam_from_depth",
     "match_from_depth",
     "pixel_grid",
+    "plane_fit_normals",
     "point_rays",
     "project",
     "relative_pose",
@@ -879,3 +880,148 @@ def depth_normals(depth: Tensor, K: Tensor) -> Tensor:
     n = torch.where(ok[..., None], n, to_cam)
     flip = (n * to_cam).sum(-1, keepdim=True) < 0
     return torch.where(flip, -n, n) + 0.0  # + 0.0: no negative zeros
+
+
+def _smallest_eigenvector_sym3(c: Tensor) -> tuple[Tensor, Tensor]:
+    """Eigenvalues and the smallest eigenvalue's unit eigenvector of symmetric 3x3 matrices.
+
+    Closed form (the trigonometric solution of the characteristic cubic, then
+    the largest cross product of two rows of ``C - lambda_min I``): about 30x
+    faster than ``torch.linalg.eigh`` on millions of matrices on a CPU.
+
+    Args:
+        c: ``(6, *)`` upper triangles ``c00, c01, c02, c11, c12, c22``.
+
+    Returns:
+        ``(3, *)`` eigenvalues, ascending, and ``(*, 3)`` eigenvectors (any
+        unit vector where the smallest eigenvalue is not simple).
+    """
+    a00, a01, a02, a11, a12, a22 = c
+    q = (a00 + a11 + a22) / 3
+    p1 = a01**2 + a02**2 + a12**2
+    p2 = (a00 - q) ** 2 + (a11 - q) ** 2 + (a22 - q) ** 2 + 2 * p1
+    p = torch.sqrt(p2 / 6).clamp_min(torch.finfo(c.dtype).tiny)
+    b00, b11, b22 = (a00 - q) / p, (a11 - q) / p, (a22 - q) / p
+    b01, b02, b12 = a01 / p, a02 / p, a12 / p
+    det = b00 * (b11 * b22 - b12**2) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = torch.acos((det / 2).clamp(-1, 1)) / 3
+    big = q + 2 * p * torch.cos(phi)
+    small = q + 2 * p * torch.cos(phi + 2 * torch.pi / 3)
+    mid = 3 * q - big - small
+    r0 = torch.stack([a00 - small, a01, a02], -1)
+    r1 = torch.stack([a01, a11 - small, a12], -1)
+    r2 = torch.stack([a02, a12, a22 - small], -1)
+    cands = torch.stack(
+        [torch.linalg.cross(r0, r1), torch.linalg.cross(r0, r2), torch.linalg.cross(r1, r2)]
+    )
+    norms = cands.norm(dim=-1)
+    best = norms.argmax(0)
+    vec = cands.gather(0, best[None, ..., None].expand(1, *best.shape, 3))[0]
+    norm = norms.gather(0, best[None])[0]
+    unit = torch.zeros_like(vec)
+    unit[..., 2] = 1.0
+    vec = torch.where(
+        norm[..., None] > 0, vec / norm.clamp_min(torch.finfo(c.dtype).tiny)[..., None], unit
+    )
+    return torch.stack([small, mid, big]), vec
+
+
+def plane_fit_normals(
+    depth: Tensor,
+    K: Tensor,
+    window: int = 15,
+    step: int = 2,
+    max_rel_depth: float = 0.05,
+    rows: int = 256,
+) -> Tensor:
+    """Unit surface normals of a depth map by a plane fit over a window, facing the camera.
+
+    Each pixel's normal is the least-variance direction (the eigenvector of the
+    smallest eigenvalue of the scatter matrix) of the back-projected points in
+    the ``window x window`` patch around it, taken every ``step`` pixels, whose
+    depth agrees with the centre's within ``max_rel_depth``, so that a patch
+    across a depth edge fits only its own side. Unlike :func:`depth_normals`'
+    central differences, the fit averages out the noise and the blocks of a
+    network's depth, which ``colmap stereo_fusion``'s 10 degree normal check
+    needs (docs/design.md#normals-for-colmap). Where fewer than three points
+    agree, or they lie on a line, the normal is :func:`depth_normals`'; every
+    normal is flipped to face the camera.
+
+    Args:
+        depth: ``(H, W)`` z-depth, ``<= 0`` where unknown.
+        K: ``(3, 3)`` intrinsics.
+        window: odd side of the patch in pixels, >= 3.
+        step: spacing of the patch's samples in pixels, >= 1 (the samples are
+            the offsets ``-r, -r + step, ...`` up to ``r = window // 2``).
+        max_rel_depth: relative depth agreement with the centre that a
+            sample needs to join the fit, > 0.
+        rows: image rows fitted at a time (memory: about ``rows * W * 200``
+            bytes); the result does not depend on it.
+
+    Returns:
+        ``(H, W, 3)`` normals (OpenCV axes: a wall facing the camera is
+        ``(0, 0, -1)``), in ``depth``'s dtype.
+
+    Raises:
+        InputError: for other shapes, a window that is even or below 3, a
+            step, ``rows`` or ``max_rel_depth`` that is not positive.
+
+    Example:
+        >>> K = torch.tensor([[50.0, 0, 15.5], [0, 50, 11.5], [0, 0, 1]])
+        >>> plane_fit_normals(torch.full((24, 32), 3.0), K)[5, 7].tolist()
+        [0.0, 0.0, -1.0]
+    """
+    from gdmvs.errors import InputError
+
+    if depth.ndim != 2 or K.shape != (3, 3):
+        raise InputError(
+            "depth, K", "shapes (H, W) and (3, 3)", f"{tuple(depth.shape)}, {tuple(K.shape)}"
+        )
+    if window < 3 or window % 2 == 0:
+        raise InputError("window", "an odd integer >= 3", repr(window))
+    for name, value in (("step", step), ("rows", rows)):
+        if value < 1:
+            raise InputError(name, "an integer >= 1", repr(value))
+    if not max_rel_depth > 0:
+        raise InputError("max_rel_depth", "a number > 0", repr(max_rel_depth))
+    h, w = depth.shape
+    f64 = torch.float64
+    d64 = depth.to(f64)
+    K64 = K.to(f64)
+    rays = unproject(
+        pixel_grid(h, w, f64, depth.device), torch.ones(h * w, dtype=f64, device=depth.device), K64
+    ).reshape(h, w, 3)
+    valid = d64 > 0
+    X = (rays * torch.where(valid, d64, 0.0)[..., None]).permute(2, 0, 1)  # (3, H, W)
+    r = window // 2
+    offsets = range(-r, r + 1, step)
+    Xp = torch.nn.functional.pad(X, (r, r, r, r))  # zero depth outside: never joins a fit
+    dp = torch.nn.functional.pad(torch.where(valid, d64, 0.0), (r, r, r, r))
+    pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]  # the scatter's upper triangle
+    out = depth_normals(d64, K64)  # the fallback, overwritten where a plane fits
+    for top in range(0, h, rows):
+        bot = min(top + rows, h)
+        dc, Xc = d64[top:bot], X[:, top:bot]
+        sw = torch.zeros_like(dc)
+        s1 = torch.zeros_like(Xc)
+        s2 = torch.zeros(6, *dc.shape, dtype=f64, device=depth.device)
+        for dy in offsets:
+            for dx in offsets:
+                dn = dp[top + r + dy : bot + r + dy, r + dx : r + dx + w]
+                Xn = Xp[:, top + r + dy : bot + r + dy, r + dx : r + dx + w] - Xc  # centred
+                wgt = ((dn > 0) & ((dn - dc).abs() <= max_rel_depth * dc)).to(f64)
+                sw += wgt
+                wX = wgt * Xn
+                s1 += wX
+                for k, (i, j) in enumerate(pairs):
+                    s2[k] += wX[i] * Xn[j]
+        n = sw.clamp_min(1)
+        mean = s1 / n
+        cov = torch.stack([s2[k] / n - mean[i] * mean[j] for k, (i, j) in enumerate(pairs)])
+        evals, normal = _smallest_eigenvector_sym3(cov)
+        # A plane needs three points off one line: the middle eigenvalue must not vanish.
+        ok = valid[top:bot] & (sw >= 3) & (evals[1] > 1e-6 * evals[2])
+        out[top:bot] = torch.where(ok[..., None], normal, out[top:bot])
+    to_cam = -rays / rays.norm(dim=-1, keepdim=True)
+    flip = (out * to_cam).sum(-1, keepdim=True) < 0
+    return (torch.where(flip, -out, out) + 0.0).to(depth.dtype)  # + 0.0: no negative zeros

@@ -56,7 +56,7 @@ from gdmvs._version import __version__
 from gdmvs.api import MIN_IMAGE_SIZE, REFINEMENTS, DepthPredictor, world_points
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
 from gdmvs.fusion import iter_fused_clouds
-from gdmvs.geometry import depth_normals, scale_intrinsics
+from gdmvs.geometry import plane_fit_normals, scale_intrinsics
 from gdmvs.io import (
     PlyWriter,
     Scene,
@@ -97,6 +97,13 @@ DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR, NORMAL_DIR = (
     "normal",
 )
 """Sub-folders of an output folder of :func:`estimate_scene_depths`."""
+
+WORKSPACE_NORMALS = {"window": 21, "step": 3, "max_rel_depth": 0.05}
+"""Plane-fit settings of the normals :func:`write_colmap_workspace` derives
+from unrefined depth (:func:`gdmvs.geometry.plane_fit_normals`). Chosen on
+``benchmarks/colmap_fusion.py``'s scene: ``colmap stereo_fusion`` kept 602
+points of the network's depth with central-difference normals, 5,543 with
+these, 7,369 with a 31-pixel window (docs/design.md#normals-for-colmap)."""
 
 
 @dataclass(frozen=True)
@@ -753,7 +760,8 @@ def write_colmap_workspace(
     confidence is below ``min_confidence``), ``stereo/normal_maps/
     <name>.geometric.bin`` (camera axes: the refinement's normals,
     ``normal/<key>.pfm``, where the run wrote them, else normals derived
-    from the depth, :func:`gdmvs.geometry.depth_normals`) and
+    from the depth by a plane fit, :func:`gdmvs.geometry.plane_fit_normals`
+    with the workspace's window, docs/design.md#normals-for-colmap) and
     ``stereo/fusion.cfg`` / ``patch-match.cfg`` (the image list). Then, e.g.,
     ``colmap stereo_fusion --workspace_path WS --input_type geometric
     --output_path fused.ply``.
@@ -798,7 +806,7 @@ def write_colmap_workspace(
         else:
             d64 = torch.from_numpy(depth.astype(np.float64))
             K64 = torch.from_numpy(np.array(scene.K[v], np.float64))
-            n_cam = depth_normals(d64, K64).numpy()
+            n_cam = plane_fit_normals(d64, K64, **WORKSPACE_NORMALS).numpy()
         normals = np.where(depth[..., None] > 0, n_cam, 0.0)
         write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
         dest = ws / "images" / name

@@ -893,6 +893,7 @@ def render_scene(
     rig: Rig = "random",
     scale: float | None = None,
     photo_textures: bool = False,
+    one_camera: bool = False,
 ) -> SyntheticScene:
     """Render one procedural scene with exact depth, deterministically from ``seed``.
 
@@ -913,6 +914,10 @@ def render_scene(
         photo_textures: texture about half of the surfaces with photographs
             (:mod:`gdmvs.data.textures`), drawn from a separate stream of the
             seed, so ``False`` renders exactly the scene it always did.
+        one_camera: every view gets view 0's intrinsics, as photos of one
+            camera at one zoom do (what ``colmap feature_extractor
+            --ImageReader.single_camera 1`` assumes); the scene, the poses and
+            view 0 stay as they are without it.
 
     Returns:
         The scene: images (V, 3, H, W), depths (V, H, W), K (V, 3, 3), poses
@@ -945,6 +950,8 @@ def render_scene(
     # Draw a fixed number of cameras, so that fewer views give a prefix of the same scene.
     cams = _cameras(seed, rig, height, width, max(num_views, _MIN_CAMERAS))
     scene = _build_scene(seed, cams)
+    if one_camera:
+        cams = _Cameras(cams.K[:1].expand_as(cams.K).clone(), cams.R, cams.centres)
     cams_v = _Cameras(*(x[:num_views] for x in (cams.K, cams.R, cams.centres)))
     k64, rot64, centre64 = cams_v.K, cams_v.R, cams_v.centres
 
