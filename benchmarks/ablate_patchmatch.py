@@ -5,7 +5,14 @@
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
 defaults) and nothing else; ``network`` is the bundled network's own output,
-the seed every other row refines. The network runs once per image, so every
+the seed every other row refines. ``geometric`` adds the scene's second,
+geometric-consistency pass (``geometric_consistency_pass``) to the default
+row: every view of the scene is refined first (each as the reference, the
+others its sources), then the reference again against the others' depth;
+``pass2_only`` is its control, the same second pass with
+``geometric_weight=0`` (one more full-resolution iteration, no geometry).
+Their seconds are the reference's two passes (the other views' first passes
+are shared work of a scene run, not counted). The network runs once per image, so every
 row refines the same depth and confidence. Held-out: the first ``--scenes``
 scenes of ``heldout_scenes(50, 256, 320, 5)``; AbsRel, delta < 1.05 and
 < 1.01 over all pixels, and the seconds per scene of the refinement alone.
@@ -31,7 +38,7 @@ import eval_real
 from gdmvs import DepthPredictor
 from gdmvs.data.synthetic import heldout_scenes
 from gdmvs.io.images import resize_with_intrinsics
-from gdmvs.patchmatch import PatchMatchConfig, patchmatch_refine
+from gdmvs.patchmatch import PatchMatchConfig, geometric_consistency_pass, patchmatch_refine
 
 ROWS: dict[str, dict[str, object]] = {
     "network": {},
@@ -48,7 +55,34 @@ ROWS: dict[str, dict[str, object]] = {
     "dense_5x5": {"window_radius": 2, "window_step": 1},
     "dense_7x7": {"window_radius": 3, "window_step": 1},
     "colour": {"colour": True},
+    "geometric": {},
+    "pass2_only": {"geometric_weight": 0.0},
 }
+SECOND_PASS = ("geometric", "pass2_only")
+
+
+def first_passes(predict, images, K, poses, ref_depth):
+    """Every view refined with the defaults as the reference (the others its sources).
+
+    View 0's first pass is ``ref_depth`` (already computed); returns the
+    ``(V, H, W)`` depths, the ``(V, H, W)`` network confidences and the
+    source lists.
+    """
+    V = len(images)
+    sources = [[u for u in range(V) if u != v] for v in range(V)]
+    depths, confs = [], []
+    for v in range(V):
+        idx = [v, *sources[v]]
+        seed = predict(images[v], images[idx[1:]], K[idx], poses[idx], refine=None)
+        confs.append(seed.confidence)
+        depths.append(
+            ref_depth
+            if v == 0
+            else patchmatch_refine(
+                images[idx], K[idx], poses[idx], seed.depth, seed.confidence
+            ).depth
+        )
+    return torch.stack(depths), torch.stack(confs), sources
 
 
 def main() -> None:
@@ -70,6 +104,23 @@ def main() -> None:
     images = torch.from_numpy(np.stack([left, right])).permute(0, 3, 1, 2).float() / 255
     real_seed = predict(left, [right], K, poses, refine=None)
 
+    def refine(images, K, poses, seed, cfg, name, scene_cache, key):
+        """The row's depth of view 0 and the seconds it took."""
+        t0 = time.perf_counter()
+        if name not in SECOND_PASS:
+            depth = patchmatch_refine(images, K, poses, seed.depth, seed.confidence, cfg).depth
+            return depth, time.perf_counter() - t0
+        if key not in scene_cache:
+            t0 = time.perf_counter()
+            first = patchmatch_refine(images, K, poses, seed.depth, seed.confidence).depth
+            first_seconds = time.perf_counter() - t0
+            scene_cache[key] = (*first_passes(predict, images, K, poses, first), first_seconds)
+        depths, confs, sources, first_seconds = scene_cache[key]
+        t0 = time.perf_counter()
+        out = geometric_consistency_pass(images, K, poses, depths, sources, confs, cfg, views=[0])
+        return out[0].depth, first_seconds + time.perf_counter() - t0
+
+    cache: dict[object, tuple] = {}
     rows = {}
     for name in args.rows:
         cfg = PatchMatchConfig(**ROWS[name]) if name != "network" else None  # type: ignore[arg-type]
@@ -78,11 +129,8 @@ def main() -> None:
         for s, seed in zip(scenes, seeds, strict=True):
             depth = seed.depth
             if cfg is not None:
-                t0 = time.perf_counter()
-                depth = patchmatch_refine(
-                    s.images, s.K, s.poses, seed.depth, seed.confidence, cfg
-                ).depth
-                seconds += time.perf_counter() - t0
+                depth, took = refine(s.images, s.K, s.poses, seed, cfg, name, cache, id(s))
+                seconds += took
             ratio = depth / s.depths[0]
             worst = torch.maximum(ratio, 1 / ratio)
             abs_rel += float((ratio - 1).abs().sum())
@@ -95,14 +143,12 @@ def main() -> None:
             "delta_1.01": round(d101 / n, 4),
             "seconds_per_scene": round(seconds / len(scenes), 2),
         }
-        depth, t0 = real_seed.depth, time.perf_counter()
+        depth, took = real_seed.depth, 0.0
         if cfg is not None:
-            depth = patchmatch_refine(
-                images, K, poses, real_seed.depth, real_seed.confidence, cfg
-            ).depth
+            depth, took = refine(images, K, poses, real_seed, cfg, name, cache, "real")
         real = {
             **eval_real.scores(eval_real._resize_inverse(depth.double().numpy(), (H, W)), pair),
-            "seconds": round(time.perf_counter() - t0, 2),
+            "seconds": round(took, 2),
         }
         rows[name] = {
             "changes": {k: str(v) for k, v in ROWS[name].items()},

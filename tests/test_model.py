@@ -181,6 +181,33 @@ def test_inference_runs_per_sample_and_in_chunks_with_the_same_depth():
     )
 
 
+def test_a_scene_gives_the_same_depth_alone_and_in_a_batch():
+    """The global search's samples follow each scene's own segments, not its batch-mates'.
+
+    Scene 0's sources look 40 degrees away, so its visible segments are shorter
+    (8 samples) than scene 1's (9). With one sample count for the whole batch,
+    scene 0's depth changed by up to 11% with its batch-mate.
+    """
+    net = randomise_heads(GDPoseMVS(TINY.replace(init="search"))).eval().double()
+    images, K, poses = rig(2, 3, 96, 128)
+    turn = math.radians(40)
+    R = torch.tensor(
+        [[math.cos(turn), 0, math.sin(turn)], [0, 1, 0], [-math.sin(turn), 0, math.cos(turn)]]
+    )
+    for v in (1, 2):
+        centre = -poses[0, v, :3, :3].T @ poses[0, v, :3, 3]
+        poses[0, v, :3, :3] = R
+        poses[0, v, :3, 3] = -R @ centre
+    images, K, poses = images.double(), K.double(), poses.double()
+    with torch.no_grad():
+        alone = net(images[:1], K[:1], poses[:1])
+        second = net(images[1:], K[1:], poses[1:])
+        batch = net(images, K, poses)
+    torch.testing.assert_close(batch.depth[:1], alone.depth, rtol=1e-9, atol=0)
+    torch.testing.assert_close(batch.depth[1:], second.depth, rtol=1e-9, atol=0)
+    torch.testing.assert_close(batch.confidence[:1], alone.confidence, rtol=1e-9, atol=1e-12)
+
+
 def test_eval_is_bitwise_repeatable_and_keeps_no_state():
     net = make().eval()
     images, K, poses = rig(1, 4, 32, 48)

@@ -13,8 +13,10 @@ from gdmvs import geometry as G
 from gdmvs.errors import InputError, InputTypeError
 from gdmvs.patchmatch import (
     PatchMatchConfig,
+    _geometric_costs,
     _prepare,
     _source_costs,
+    geometric_consistency_pass,
     occluded_in_all,
     patchmatch_refine,
     plane_depth_at,
@@ -165,6 +167,107 @@ def test_weak_texture_keeps_the_seed():
     assert not bool(res.matched.any())
     assert torch.allclose(res.depth, seed, rtol=1e-6, atol=0)
     assert bool((res.cost == 1).all())
+
+
+def plane_depths(normal, offset, K, poses, H, W) -> torch.Tensor:
+    """``(V, H, W)`` z-depth of the plane ``n . X = offset`` (world frame) in each view, float64."""
+    n = torch.tensor(normal, dtype=torch.float64)
+    n = n / n.norm()
+    out = []
+    for v in range(len(K)):
+        rays = G.unproject(
+            G.pixel_grid(H, W, torch.float64), torch.ones(H * W, dtype=torch.float64), K[v].double()
+        )
+        R, t = poses[v, :3, :3].double(), poses[v, :3, 3].double()
+        centre = -R.T @ t
+        out.append(((offset - n @ centre) / ((rays @ R) @ n)).reshape(H, W))
+    return torch.stack(out)
+
+
+def test_geometric_cost_is_the_forward_backward_reprojection_error():
+    """Against a float64 oracle: the source's depth read from the plane itself, not a map."""
+    normal, offset = PLANES["slanted"]
+    images, K, poses, gt = plane_scene(normal, offset, views=3)
+    H, W = gt.shape
+    truth = plane_depths(normal, offset, K, poses, H, W)
+    cfg = PatchMatchConfig(geometric_max_px=50.0)
+    sc = _prepare(images, K, poses[1:], gt, torch.ones_like(gt), cfg, truth[1:].float())
+    assert sc.geo is not None
+    every = slice(0, len(sc.order))
+    inv_true = 1.0 / truth[0].reshape(-1)[sc.order]
+    on = _geometric_costs(sc, sc.geo, every, inv_true.float()) / cfg.geometric_weight
+    inside = on < cfg.geometric_max_px
+    assert float(inside.float().mean()) > 0.6 and float(on[inside].median()) < 0.01
+    # 4% nearer: the oracle's round trip, in float64.
+    inv = inv_true * 1.04
+    X = sc.rays[every].double() / inv[:, None]
+    n = torch.tensor(normal, dtype=torch.float64)
+    n = n / n.norm()
+    for s in range(2):
+        R, t = poses[s + 1, :3, :3].double(), poses[s + 1, :3, 3].double()
+        Ks = K[s + 1].double()
+        q = (X @ R.T + t) @ Ks.T
+        uv = q[:, :2] / q[:, 2:]
+        ray_s = torch.cat([uv, torch.ones_like(uv[:, :1])], -1) @ torch.linalg.inv(Ks).T
+        centre = -R.T @ t
+        d = (offset - n @ centre) / ((ray_s @ R) @ n)  # the plane's depth at that source point
+        back = (ray_s * d[:, None] - t) @ R  # R^T (X_s - t): reference frame
+        p = back @ K[0].double().T
+        want = (p[:, :2] / p[:, 2:] - sc.uv[every].double()).norm(dim=-1)
+        got = _geometric_costs(sc, sc.geo, every, inv.float())[s] / cfg.geometric_weight
+        ok = inside[s] & (got < cfg.geometric_max_px)
+        assert float(ok.float().mean()) > 0.5 and float(want[ok].median()) > 0.3
+        assert float((got[ok] - want[ok]).abs().max()) < 0.02
+
+
+def test_geometric_pass_follows_the_sources_depth():
+    """Sources whose depth says the surface is 3% farther pull the reference there."""
+    normal, offset = PLANES["fronto-parallel"]
+    images, K, poses, gt = plane_scene(normal, offset, H=64, W=80, views=3)
+    depths = plane_depths(normal, offset, K, poses, 64, 80).float()
+    wrong = depths.clone()
+    wrong[1:] *= 1.03
+    sources = [[1, 2], [0, 2], [0, 1]]
+    strong = PatchMatchConfig(
+        prior_weight=0.0, geometric_weight=5.0, geometric_max_px=20.0, geometric_iters=(4,)
+    )
+    pulled = geometric_consistency_pass(images, K, poses, wrong, sources, config=strong, views=[0])
+    kept = geometric_consistency_pass(
+        images, K, poses, wrong, sources, config=strong.replace(geometric_weight=0.0), views=[0]
+    )
+    assert float(interior(kept[0].depth / gt - 1).abs().median()) < 2e-3  # the photometry
+    assert float(interior(pulled[0].depth / gt - 1).median()) > 0.015  # the geometry
+
+
+def test_geometric_pass_is_order_free_scale_equivariant_and_checked():
+    normal, offset = PLANES["slanted"]
+    images, K, poses, gt = plane_scene(normal, offset, H=48, W=64, views=3)
+    depths = (plane_depths(normal, offset, K, poses, 48, 64) * 1.02).float()
+    sources = [[1, 2], [2, 0], [0, 1]]
+    cfg = PatchMatchConfig()
+    a = geometric_consistency_pass(images, K, poses, depths, sources, config=cfg, views=[0, 1])
+    b = geometric_consistency_pass(images, K, poses, depths, sources, config=cfg, views=[1, 0])
+    assert list(a) == [0, 1] and list(b) == [1, 0]
+    for v in (0, 1):
+        assert torch.equal(a[v].depth, b[v].depth)
+    idx = [1, 2, 0]
+    by_hand = patchmatch_refine(
+        images[idx], K[idx], poses[idx], depths[1], None, cfg.replace(iters=cfg.geometric_iters),
+        source_depths=depths[[2, 0]],
+    )  # fmt: skip
+    assert torch.equal(by_hand.depth, a[1].depth)
+    P = poses.clone()
+    P[:, :3, 3] *= 1e3
+    big = geometric_consistency_pass(images, K, P, 1e3 * depths, sources, config=cfg, views=[0])
+    assert agree(big[0].depth, 1e3 * a[0].depth) > 0.99
+    with pytest.raises(InputError, match="sources"):
+        geometric_consistency_pass(images, K, poses, depths, [[0, 1], [0], [0]], views=[0])
+    with pytest.raises(InputError, match="sources"):
+        geometric_consistency_pass(images, K, poses, depths, [[1]], views=[0])
+    with pytest.raises(InputError, match="source_depths"):
+        patchmatch_refine(images, K, poses, gt, source_depths=depths)
+    with pytest.raises(InputError, match="geometric_iters"):
+        PatchMatchConfig(geometric_iters=())
 
 
 def test_plane_depth_at_matches_ray_plane_intersection():

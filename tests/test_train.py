@@ -274,3 +274,22 @@ def test_a_short_run_with_every_new_option(tmp_path):
     assert float(row["search"]) > 0 and torch.isfinite(torch.tensor(float(row["loss"])))
     assert load_model(tmp_path / "run" / "final.safetensors").config.init == "search"
     assert isinstance(model, GDPoseMVS)
+
+
+def test_search_loss_brackets_the_truth_and_ignores_padded_samples():
+    from gdmvs.train import search_loss
+
+    # Pixel 0: inverse depths 1, .5, .25 and the truth at .75, halfway between samples 0
+    # and 1. Pixel 1: its segment ends behind the camera (depth 0, inverse 1e12, as a
+    # segment's far end can), repeated by the padding; the truth at inverse .6 is then
+    # "bracketed" by samples 2 and 3, the padded one: no target there.
+    depth = torch.tensor([[1.0, 2.0, 4.0, 4.0], [1.0, 2.0, 0.0, 0.0]]).reshape(1, 1, 2, 4)
+    logits = torch.tensor([0.0, 3.0, 1.0, float("-inf")]).expand(1, 1, 2, 4).clone()
+    logits.requires_grad_(True)
+    valid = torch.ones(1, 1, 2, dtype=torch.bool)
+    gt = torch.tensor([[1 / 0.75, 1 / 0.6]])
+    loss = search_loss(logits, depth, valid, gt)
+    logp = torch.log_softmax(logits[0, 0, 0], -1)
+    assert torch.isclose(loss, -(0.5 * logp[0] + 0.5 * logp[1]))  # pixel 1 has no target
+    loss.backward()
+    assert logits.grad is not None and torch.isfinite(logits.grad).all()

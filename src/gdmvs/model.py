@@ -206,16 +206,28 @@ def search_initial_depth(
 
     Returns:
         ``(depth, logits, sample_depth)``: ``(B, N)`` fused depth, ``(B, S, N, M)``
-        logits and ``(B, S, N, M)`` reference depth of every sample.
+        logits and ``(B, S, N, M)`` reference depth of every sample. ``M`` is
+        the largest sample count of the batch; a scene with fewer samples has
+        its last sample repeated, with logit ``-inf``.
     """
+    # One sample per feature pixel of each scene's longest segment, so that a scene's
+    # samples (and depth) do not depend on the other scenes of its batch; shorter
+    # scenes are padded with repeats of the segment's end, masked out of the search.
     length = (init.lam_hi - init.lam_lo).masked_fill(~init.valid, 0)
-    M = int(min(max_samples, max(2, math.ceil(float(length.max()) if length.numel() else 0) + 1)))
+    B = length.shape[0]
+    longest = length.reshape(B, -1).amax(1) if length[0].numel() else length.new_zeros(B)
+    counts = [int(min(max_samples, max(2, math.ceil(float(x)) + 1))) for x in longest]
+    M = max(counts)
+    fractions = torch.ones(B, M, device=ref.device)
+    for b, m in enumerate(counts):
+        fractions[b, :m] = torch.linspace(0.0, 1.0, m, device=ref.device)
     corr, lam = epipolar_search(
-        ref, src, init.lines.origin, init.lines.direction, init.lam_lo, init.lam_hi, M
+        ref, src, init.lines.origin, init.lines.direction, init.lam_lo, init.lam_hi, M, fractions
     )
-    logits = corr * temperature
+    idx = torch.arange(M, device=corr.device)
+    padded = idx >= torch.tensor(counts, device=corr.device)[:, None]  # (B, M)
+    logits = (corr * temperature).masked_fill(padded[:, None, None], float("-inf"))
     best = logits.argmax(-1, keepdim=True)
-    idx = torch.arange(M, device=logits.device)
     near = (idx - best).abs() <= window
     w = torch.softmax(logits.masked_fill(~near, float("-inf")), dim=-1)
     lam_star = (w * lam).sum(-1)

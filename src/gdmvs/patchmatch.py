@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -37,6 +38,7 @@ from gdmvs.errors import InputError
 __all__ = [
     "PatchMatchConfig",
     "PatchMatchResult",
+    "geometric_consistency_pass",
     "occluded_in_all",
     "patchmatch_refine",
     "plane_depth_at",
@@ -102,6 +104,14 @@ class PatchMatchConfig:
             planes on the visible segment: the ablation's "no seed").
         use_propagation: try the neighbours' planes (else perturbations and
             random planes only: the ablation's "no propagation").
+        geometric_weight: with ``source_depths`` (the geometric-consistency
+            pass), each source's cost grows by this times the forward-backward
+            reprojection error through its depth map, in pixels, capped at
+            ``geometric_max_px`` (COLMAP's 0.3 and 3 px).
+        geometric_max_px: the cap of that error.
+        geometric_iters: the ``iters`` of :func:`geometric_consistency_pass`'s
+            second pass (one level at full resolution: it starts from the
+            first pass's depth).
         chunk_pixels: pixels evaluated at once; bounds the memory.
         seed: seed of the random planes (the result is deterministic).
 
@@ -135,6 +145,9 @@ class PatchMatchConfig:
     weak_match_cost: float = 0.3
     use_network_seed: bool = True
     use_propagation: bool = True
+    geometric_weight: float = 0.3
+    geometric_max_px: float = 3.0
+    geometric_iters: tuple[int, ...] = (1,)
     chunk_pixels: int = 1 << 16
     seed: int = 0
 
@@ -161,7 +174,21 @@ class PatchMatchConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise InputError(f"PatchMatchConfig.{name}", f"an int >= {low}", repr(v))
+        if (
+            not isinstance(self.geometric_iters, tuple)
+            or not self.geometric_iters
+            or not all(
+                isinstance(i, int) and not isinstance(i, bool) and i >= 0
+                for i in self.geometric_iters
+            )
+        ):
+            raise InputError(
+                "PatchMatchConfig.geometric_iters",
+                "a non-empty tuple of ints >= 0",
+                repr(self.geometric_iters),
+            )
         for name in (
+            "geometric_weight",
             "sigma_color",
             "prior_weight",
             "perturb_px",
@@ -177,7 +204,7 @@ class PatchMatchConfig:
             raise InputError(
                 "PatchMatchConfig.view_selection", "'weighted' or 'topk'", repr(self.view_selection)
             )
-        for name in ("sigma_space", "prior_scale", "view_sigma"):
+        for name in ("sigma_space", "prior_scale", "view_sigma", "geometric_max_px"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v > 0 or not math.isfinite(v):
                 raise InputError(f"PatchMatchConfig.{name}", "a finite number > 0", repr(v))
@@ -276,6 +303,20 @@ class _Scene(NamedTuple):
     inv_hi: Tensor  # (N,) largest
     prior_inv: Tensor  # (N,) the network's inverse depth
     prior_conf: Tensor  # (N,) the network's confidence
+    geo: _Geometric | None  # the sources' depth maps, for the geometric-consistency term
+
+
+class _Geometric(NamedTuple):
+    """What the geometric-consistency term needs (scene units: translations / scale)."""
+
+    depth: Tensor  # (S, 1, H, W) the sources' depth maps, 0 where unknown
+    R: Tensor  # (S, 3, 3) src_R_ref
+    t: Tensor  # (S, 3) src_t_ref
+    K_src: Tensor  # (S, 3, 3)
+    K_src_inv: Tensor  # (S, 3, 3)
+    K_ref: Tensor  # (3, 3)
+    weight: float
+    max_px: float
 
 
 Pixels = slice | Tensor
@@ -405,6 +446,7 @@ def _prepare(
     prior_depth: Tensor,
     prior_conf: Tensor,
     cfg: PatchMatchConfig,
+    src_depth: Tensor | None = None,
 ) -> _Scene:
     V, _, H, W = images.shape
     dev = images.device
@@ -453,6 +495,18 @@ def _prepare(
         inv_hi=inv_hi,
         prior_inv=1.0 / prior_depth.reshape(-1)[order],
         prior_conf=prior_conf.reshape(-1)[order],
+        geo=None
+        if src_depth is None
+        else _Geometric(
+            depth=src_depth[:, None].contiguous(),
+            R=src_T_ref[:, :3, :3],
+            t=src_T_ref[:, :3, 3],
+            K_src=K[1:],
+            K_src_inv=torch.linalg.inv(K[1:]),
+            K_ref=K[0],
+            weight=cfg.geometric_weight,
+            max_px=cfg.geometric_max_px,
+        ),
     )
 
 
@@ -498,7 +552,47 @@ def _source_costs(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor
         ncc = ncc.sum(-1)
         inside = (col0[:, 2] > 0) & (col0[:, :2].abs() <= col0[:, 2:]).all(-1)
         out.append(torch.where(inside, 1.0 - ncc.clamp(-1, 1), torch.full_like(ncc, _UNSEEN_COST)))
-    return torch.stack(out)
+    costs = torch.stack(out)
+    if sc.geo is not None:
+        seen = costs < _UNSEEN_COST
+        costs = torch.where(seen, costs + _geometric_costs(sc, sc.geo, px, inv), costs)
+    return costs
+
+
+def _geometric_costs(sc: _Scene, geo: _Geometric, px: Pixels, inv: Tensor) -> Tensor:
+    """``(S, P)`` ``weight * min(e, max_px)``, ``e`` the forward-backward reprojection error.
+
+    The hypothesis' point is projected into each source, the source's depth
+    read there (bilinear, where its four pixels have a depth), that point projected back
+    into the reference; ``e`` is the distance, in reference pixels, from
+    where it started (COLMAP's geometric consistency, Schönberger et al.
+    2016, Sec. 4.3). Pixels are scale-free, so the term keeps scale
+    equivariance. Where the source has no depth, ``e`` is the cap.
+    """
+    H, W = sc.size
+    X = sc.rays[px] / inv[:, None]  # (P, 3) reference camera
+    Xs = torch.einsum("sij,pj->spi", geo.R, X) + geo.t[:, None]  # (S, P, 3)
+    q = torch.einsum("sij,spj->spi", geo.K_src, Xs)
+    z = q[..., 2]
+    uv = q[..., :2] / z.clamp_min(1e-12)[..., None]
+    scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], device=uv.device)
+    grid = (uv * scale - 1)[:, :, None]  # (S, P, 1, 2)
+    # Bilinear in the source's depth, where all four neighbours have one: nearest
+    # (COLMAP's) adds up to half a pixel of error, a cost that rivals the NCC's.
+    d = F.grid_sample(geo.depth, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    known = F.grid_sample(
+        (geo.depth > 0).to(geo.depth.dtype), grid, mode="bilinear", align_corners=True
+    )
+    d = torch.where(known > 0.999, d, torch.zeros_like(d))[:, 0, :, 0]  # (S, P)
+    pix = torch.cat([uv, torch.ones_like(z)[..., None]], -1)
+    back = torch.einsum("sij,spj->spi", geo.K_src_inv, pix) * d[..., None]  # source camera
+    Xr = torch.einsum("sji,spj->spi", geo.R, back - geo.t[:, None])  # R^T (X - t)
+    p = Xr @ geo.K_ref.T
+    ok = (z > 0) & (d > 0) & (p[..., 2] > 0)
+    ref_uv = sc.uv[px].to(p.dtype)
+    err = (p[..., :2] / p[..., 2:].clamp_min(1e-12) - ref_uv).norm(dim=-1)
+    err = torch.where(ok, err.clamp(max=geo.max_px), torch.full_like(err, geo.max_px))
+    return geo.weight * err
 
 
 def _sample(image: Tensor, grid: Tensor) -> Tensor:
@@ -819,6 +913,7 @@ def patchmatch_refine(
     depth: Tensor,
     confidence: Tensor | None = None,
     config: PatchMatchConfig | None = None,
+    source_depths: Tensor | None = None,
 ) -> PatchMatchResult:
     """Refine a reference depth map by multi-view PatchMatch, seeded by it.
 
@@ -830,6 +925,11 @@ def patchmatch_refine(
         confidence: ``(H, W)`` in [0, 1], how much the seed is trusted (the
             prior's weight per pixel); default 1 everywhere.
         config: the settings; default :class:`PatchMatchConfig()`.
+        source_depths: ``(V - 1, H, W)`` depth maps of the sources (a first
+            pass's), ``<= 0`` or not finite where unknown: adds the
+            geometric-consistency term (``config.geometric_weight``) at the
+            input's resolution; :func:`geometric_consistency_pass` runs a
+            scene's views this way.
 
     Returns:
         :class:`PatchMatchResult`.
@@ -849,6 +949,8 @@ def patchmatch_refine(
     if not isinstance(cfg, PatchMatchConfig):
         raise InputError("config", "a PatchMatchConfig", type(cfg).__name__)
     images, K, poses, depth, confidence = _check(images, K, poses, depth, confidence)
+    if source_depths is not None:
+        source_depths = _check_source_depths(source_depths, images)
     poses = poses.double()
     P = poses @ G.inverse_pose(poses[:1])  # reference camera as the world
     scale = float(G.scene_scale(P[None])[0])
@@ -859,7 +961,9 @@ def patchmatch_refine(
     levels = _pyramid(images, K, depth / scale, confidence, len(cfg.iters))
     state: _State | None = None
     for (imgs, K_l, seed_l, conf_l), iters in zip(levels, cfg.iters, strict=True):
-        sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg)
+        finest = imgs.shape[-2:] == images.shape[-2:]
+        geo = source_depths / scale if source_depths is not None and finest else None
+        sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg, geo)
         coarsest = state is None
         # The coarsest level starts from the network's planes, each finer one from
         # the level above (the network stays in the prior).
@@ -899,6 +1003,75 @@ def patchmatch_refine(
         matched=matched & ~hidden,
         hidden=hidden,
     )
+
+
+def geometric_consistency_pass(
+    images: Tensor,
+    K: Tensor,
+    poses: Tensor,
+    depths: Tensor,
+    sources: Sequence[Sequence[int]],
+    confidences: Tensor | None = None,
+    config: PatchMatchConfig | None = None,
+    views: Sequence[int] | None = None,
+) -> dict[int, PatchMatchResult]:
+    """A scene's second pass: each view refined again against its sources' depth maps.
+
+    COLMAP's ``--PatchMatchStereo.geom_consistency`` (Schönberger et al.,
+    ECCV 2016) and ACMM's (Xu and Tao, CVPR 2019) second pass: a plane pays,
+    per source, for the forward-backward reprojection error through that
+    source's depth map (:class:`PatchMatchConfig` ``geometric_weight``,
+    ``geometric_max_px``), so views that disagree are pulled to the surface
+    that they agree on, and occlusions no single pair can see are told
+    apart. Each view starts from its first-pass depth and runs
+    ``config.geometric_iters`` (one level, full resolution). Every view reads
+    the *first-pass* depths, so the result does not depend on the order of
+    ``views``.
+
+    Args:
+        images: ``(N, 3, H, W)`` every view of the scene, in [0, 1].
+        K: ``(N, 3, 3)`` intrinsics.
+        poses: ``(N, 4, 4)`` world-to-camera poses.
+        depths: ``(N, H, W)`` the first pass's depth of every view (e.g. the
+            refined depth of each view as the reference), positive.
+        sources: ``sources[v]``: the source views of view ``v`` (indices into
+            the scene, without ``v``).
+        confidences: ``(N, H, W)`` the prior's confidence per view; default 1.
+        config: the settings; default :class:`PatchMatchConfig()`.
+        views: the views to redo; default all.
+
+    Returns:
+        ``{view: PatchMatchResult}``, in the order of ``views``.
+
+    Raises:
+        InputError: bad shapes, or a source list that names the view itself
+            or a view outside the scene.
+    """
+    cfg = config or PatchMatchConfig()
+    from gdmvs.errors import check_shape
+
+    n = check_shape(images, "images", ("N", 3, "H", "W"))["N"]
+    check_shape(depths, "depths", (n, images.shape[-2], images.shape[-1]))
+    if len(sources) != n:
+        raise InputError("sources", f"one source list per view ({n})", f"{len(sources)} lists")
+    out: dict[int, PatchMatchResult] = {}
+    for v in range(n) if views is None else views:
+        src = list(sources[v])
+        if not src or v in src or not all(0 <= s < n for s in src):
+            raise InputError(
+                "sources", f"source views of view {v}: others of 0..{n - 1}", repr(src)
+            )
+        idx = [v, *src]
+        out[v] = patchmatch_refine(
+            images[idx],
+            K[idx],
+            poses[idx],
+            depths[v],
+            None if confidences is None else confidences[v],
+            cfg.replace(iters=cfg.geometric_iters),
+            source_depths=depths[src],
+        )
+    return out
 
 
 def occluded_in_all(
@@ -1071,6 +1244,17 @@ def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
     j = state.sc.pos[v * w + u]
     inv = plane_depth_at(state.inv[j], state.normal[j], state.sc.rays[j], fine.rays)
     return inv, state.normal[j]
+
+
+def _check_source_depths(source_depths: Tensor, images: Tensor) -> Tensor:
+    from gdmvs.errors import InputTypeError, check_shape
+
+    if not isinstance(source_depths, Tensor):
+        raise InputTypeError("source_depths", "a torch.Tensor", source_depths)
+    V, _, H, W = images.shape
+    check_shape(source_depths, "source_depths", (V - 1, H, W))
+    d = source_depths.to(images.device, torch.float32)
+    return torch.where(torch.isfinite(d) & (d > 0), d, torch.zeros_like(d))
 
 
 def _check(

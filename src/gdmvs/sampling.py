@@ -223,6 +223,7 @@ def epipolar_search(
     lam_lo: Tensor,
     lam_hi: Tensor,
     samples: int,
+    fractions: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Correlate each reference feature with samples spread over its whole epipolar segment.
 
@@ -239,6 +240,10 @@ def epipolar_search(
         lam_lo: ``(B, S, N)`` start of each segment.
         lam_hi: ``(B, S, N)`` end of each segment (``>= lam_lo``).
         samples: ``M >= 2`` positions per segment, ends included.
+        fractions: ``(B, M)`` where along the segment (0 at ``lam_lo``, 1 at
+            ``lam_hi``) each sample of each batch item lies; default ``M``
+            evenly spaced, ends included. Lets each item of a batch have its
+            own spacing (the model pads shorter items with repeats of 1).
 
     Returns:
         ``(corr, lam)``: ``(B, S, N, M)`` correlations (dot product over ``C``)
@@ -254,7 +259,12 @@ def epipolar_search(
     """
     B, S, C, h, w = src.shape
     N = h * w
-    t = torch.linspace(0.0, 1.0, samples, dtype=torch.float32, device=src.device)
+    if fractions is None:
+        t = torch.linspace(0.0, 1.0, samples, dtype=torch.float32, device=src.device)
+    else:
+        if fractions.shape != (B, samples):
+            raise ValueError(f"fractions must be ({B}, {samples}), got {tuple(fractions.shape)}")
+        t = fractions.to(src.device, torch.float32)[:, None, None, :]
     lam = lam_lo.float().unsqueeze(-1) + (lam_hi - lam_lo).float().unsqueeze(-1) * t  # (B,S,N,M)
     pix = origin.float().unsqueeze(-2) + lam.unsqueeze(-1) * direction.float().unsqueeze(-2)
     corr = correlate_along(ref.reshape(B, C, N), src.reshape(B * S, C, h, w), pix, 1)

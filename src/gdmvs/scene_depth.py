@@ -45,6 +45,7 @@ import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
+from typing import TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -98,7 +99,14 @@ DEPTH_DIR, CONFIDENCE_DIR, PREVIEW_DIR, META_DIR, MASK_DIR, NORMAL_DIR = (
 )
 """Sub-folders of an output folder of :func:`estimate_scene_depths`."""
 
-WORKSPACE_NORMALS = {"window": 21, "step": 3, "max_rel_depth": 0.05}
+
+class _PlaneFit(TypedDict):
+    window: int
+    step: int
+    max_rel_depth: float
+
+
+WORKSPACE_NORMALS: _PlaneFit = {"window": 21, "step": 3, "max_rel_depth": 0.05}
 """Plane-fit settings of the normals :func:`write_colmap_workspace` derives
 from unrefined depth (:func:`gdmvs.geometry.plane_fit_normals`). Chosen on
 ``benchmarks/colmap_fusion.py``'s scene: ``colmap stereo_fusion`` kept 602

@@ -209,7 +209,7 @@ def search_loss(logits: Tensor, depth: Tensor, valid: Tensor, gt: Tensor) -> Ten
     from the geometry).
 
     Args:
-        logits: ``(B, S, N, M)`` correlation logits.
+        logits: ``(B, S, N, M)`` correlation logits, ``-inf`` at padded samples.
         depth: ``(B, S, N, M)`` reference depth of each sample (increasing in M).
         valid: ``(B, S, N)`` the segment is visible.
         gt: ``(B, N)`` ground-truth depth at the same pixels, 0 where unknown.
@@ -223,10 +223,18 @@ def search_loss(logits: Tensor, depth: Tensor, valid: Tensor, gt: Tensor) -> Ten
     m = (inv >= inv_gt).sum(-1, keepdim=True) - 1
     ok = valid & (gt > 0)[:, None] & (m[..., 0] >= 0) & (m[..., 0] <= M - 2)
     m = m.clamp(0, M - 2)
+    # Padded samples (a scene with shorter segments than its batch-mates') have
+    # logit -inf: never a target, and masked before the product, or 0 * -inf
+    # poisons the gradient.
+    lo_logit, hi_logit = logits.gather(-1, m), logits.gather(-1, m + 1)
+    ok = ok & torch.isfinite(lo_logit[..., 0]) & torch.isfinite(hi_logit[..., 0])
     a, b = inv.gather(-1, m), inv.gather(-1, m + 1)
     f = ((a - inv_gt) / (a - b).clamp_min(1e-12)).clamp(0, 1)
     logp = torch.log_softmax(logits, dim=-1)
-    nll = -((1 - f) * logp.gather(-1, m) + f * logp.gather(-1, m + 1))[..., 0]
+    keep = ok[..., None]
+    lo = torch.where(keep, logp.gather(-1, m), torch.zeros_like(f))
+    hi = torch.where(keep, logp.gather(-1, m + 1), torch.zeros_like(f))
+    nll = -((1 - f) * lo + f * hi)[..., 0]
     nll = torch.where(ok, nll, torch.zeros_like(nll))
     return nll.sum() / ok.sum().clamp_min(1)
 
