@@ -3,6 +3,7 @@
     python benchmarks/colmap_fusion.py                 # colmap: apt install colmap
     python benchmarks/colmap_fusion.py --refine none   # the network's output only
     python benchmarks/colmap_fusion.py --truth --windows 15:2 21:3 31:3 7:1
+    python benchmarks/colmap_fusion.py --refine geometric  # the scene's second pass
 
 The scene is the photos-to-cloud test's (``render_scene(11, 240, 320,
 num_views=8, rig="ring", photo_textures=True)``), written as an MVSNet
@@ -21,6 +22,10 @@ mean depth by default). ``--truth`` adds the same for the true depth (its
 normals from the true depth), the bound of both fusions; ``--windows W:S
 ...`` re-fuses each run's workspace with its normal maps replaced by
 ``plane_fit_normals(window=W, step=S)`` (docs/design.md#normals-for-colmap).
+``geometric`` is the refined run with the second, geometric-consistency pass
+(``estimate_scene_depths(geometric=True)``). Each depth run also reports its
+depth maps against the truth (``depth``: AbsRel and delta < 1.05 / 1.01
+over every view's pixels that the run kept).
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ import torch
 from gdmvs.api import world_points
 from gdmvs.data.synthetic import render_scene
 from gdmvs.geometry import depth_normals, plane_fit_normals
-from gdmvs.io import load_scene, read_ply, write_mvsnet_scene, write_pfm
+from gdmvs.io import load_scene, read_pfm, read_ply, write_mvsnet_scene, write_pfm
 from gdmvs.metrics import pointcloud_metrics
 from gdmvs.scene_depth import (
     WORKSPACE_NORMALS,
@@ -103,9 +108,28 @@ def write_truth(s, scene_dir: Path, depth_dir: Path) -> None:
         write_pfm(depth_dir / "normal" / f"{key}.pfm", normals)
 
 
+def depth_scores(s, scene_dir: Path, depth_dir: Path) -> dict[str, float]:
+    """AbsRel and delta < 1.05 / 1.01 of a run's depth maps over the pixels it kept."""
+    ratios = []
+    for v, name in enumerate(load_scene(scene_dir).names):
+        pred = read_pfm(depth_dir / "depth" / f"{view_key(name)}.pfm")
+        gt = s.depths[v].numpy()
+        ok = pred > 0
+        ratios.append(pred[ok] / gt[ok])
+    r = np.concatenate(ratios)
+    worst = np.maximum(r, 1 / r)
+    return {
+        "abs_rel": round(float(np.abs(r - 1).mean()), 4),
+        "delta_1.05": round(float((worst < 1.05).mean()), 4),
+        "delta_1.01": round(float((worst < 1.01).mean()), 4),
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--refine", default="both", choices=["both", "none", "patchmatch"])
+    p.add_argument(
+        "--refine", default="both", choices=["both", "none", "patchmatch", "geometric", "all"]
+    )
     p.add_argument(
         "--threshold", type=float, help="precision/recall distance (default 1%% of depth)"
     )
@@ -119,7 +143,13 @@ def main() -> None:
     s = render_scene(11, 240, 320, num_views=8, rig="ring", photo_textures=True)
     truth = truth_points(s)
     threshold = args.threshold or 0.01 * float(s.depths.mean())
-    refines = {"both": [None, "patchmatch"], "none": [None], "patchmatch": ["patchmatch"]}
+    refines: dict[str, list[str | None]] = {
+        "both": [None, "patchmatch"],
+        "none": [None],
+        "patchmatch": ["patchmatch"],
+        "geometric": ["geometric"],
+        "all": [None, "patchmatch", "geometric"],
+    }
     out: dict[str, object] = {
         "benchmark": "colmap_fusion",
         "scene": "render_scene(11, 240, 320, 8, ring, photo_textures)",
@@ -139,8 +169,15 @@ def main() -> None:
                 write_truth(s, root / "scene", depth_dir)
             else:
                 t0 = time.perf_counter()
-                estimate_scene_depths(root / "scene", depth_dir, refine=refine, progress=False)
+                estimate_scene_depths(
+                    root / "scene",
+                    depth_dir,
+                    refine=None if refine is None else "patchmatch",
+                    geometric=refine == "geometric",
+                    progress=False,
+                )
                 row["depth_seconds"] = round(time.perf_counter() - t0, 1)
+                row["depth"] = depth_scores(s, root / "scene", depth_dir)
             fused = fuse_scene(
                 root / "scene", depth_dir, root / f"gdmvs_{name}.ply", progress=False
             )

@@ -30,13 +30,14 @@ def tiny_eval_net() -> GDPoseMVS:
 
 @pytest.fixture
 def colmap() -> str:
-    """Path of the ``colmap`` program: skip without it, fail if ``GDMVS_REQUIRE_COLMAP=1``.
+    """Path of the ``colmap`` program: skip without it, fail on CI.
 
-    ``.ci/run`` installs COLMAP and sets the variable, so CI runs these tests.
+    On CI (``CI=true``, or ``GDMVS_REQUIRE_COLMAP=1``, which ``.ci/run`` sets
+    after installing COLMAP) a missing program fails these tests instead.
     """
     path = shutil.which("colmap")
     if path is None:
-        if os.environ.get("GDMVS_REQUIRE_COLMAP") == "1":
-            pytest.fail("GDMVS_REQUIRE_COLMAP=1 but the colmap program is not on PATH")
+        if os.environ.get("GDMVS_REQUIRE_COLMAP") == "1" or os.environ.get("CI") == "true":
+            pytest.fail("on CI (CI=true or GDMVS_REQUIRE_COLMAP=1) but colmap is not on PATH")
         pytest.skip("the colmap program is not installed")
     return path

@@ -1011,3 +1011,56 @@ def test_from_photos_to_a_cloud_through_colmap_sfm(tmp_path, colmap):
     dist, _ = cKDTree(_world_points(s, 2)).query(cloud)
     assert np.median(dist) < 0.03 * mean_depth, np.median(dist) / mean_depth
     assert np.mean(dist < 0.05 * mean_depth) > 0.8
+
+
+def test_geometric_scene_run_is_each_views_second_pass(tmp_path, synth, weights):
+    """`geometric=True` writes, per view, the second pass against its sources' first passes."""
+    from gdmvs.patchmatch import PatchMatchConfig, patchmatch_refine
+
+    scene_dir = make_scene(tmp_path / "scene", synth, "mvsnet")
+    out = tmp_path / "out"
+    kw = {"weights": weights, "device": "cpu", "iters": ITERS, "progress": False}
+    written = estimate_scene_depths(scene_dir, out, geometric=True, **kw)
+    assert written == [f"{v:08d}.png" for v in range(V)]
+    record = json.loads((out / "meta" / "00000000.json").read_text())
+    assert record["settings"]["geometric"] is True
+    # The oracle: the same network and refinement by hand, then the library's second pass.
+    scene = load_scene(scene_dir, num_src=4)
+    pred = DepthPredictor(weights=weights, device="cpu")
+    firsts, confs = [], []
+    for v in range(V):
+        idx = [v, *scene.sources[v]]
+        K, P = torch.from_numpy(np.asarray(scene.K[idx])), torch.from_numpy(scene.poses[idx])
+        imgs = torch.from_numpy(_images(synth)[idx]).permute(0, 3, 1, 2).float() / 255
+        net = pred(imgs[0], imgs[1:], K, P, iters=ITERS, refine=None)
+        pm = patchmatch_refine(imgs, K.float(), P, net.depth, net.confidence)
+        firsts.append(torch.where(pm.hidden, torch.zeros_like(pm.depth), pm.depth))
+        confs.append(net.confidence)
+    imgs = torch.from_numpy(_images(synth)).permute(0, 3, 1, 2).float() / 255
+    K, P = torch.from_numpy(np.asarray(scene.K)).float(), torch.from_numpy(scene.poses)
+    # The pass reads unknown (hidden) source pixels as 0 and seeds each view from its own
+    # first pass, hidden pixels included, so seed with the unmasked maps.
+    sources = [list(scene.sources[v]) for v in range(V)]
+    cfg = PatchMatchConfig()
+    for v in (0, 3):
+        idx = [v, *sources[v]]
+        seed = patchmatch_refine(
+            imgs[idx], K[idx], P[idx],
+            pred(imgs[v], imgs[idx[1:]], K[idx], P[idx], iters=ITERS, refine=None).depth,
+            confs[v],
+        ).depth  # fmt: skip
+        want = patchmatch_refine(
+            imgs[idx], K[idx], P[idx], seed, confs[v], cfg.replace(iters=cfg.geometric_iters),
+            source_depths=torch.stack([firsts[s] for s in sources[v]]),
+        )  # fmt: skip
+        got = read_pfm(out / "depth" / f"{v:08d}.pfm")
+        mask = got > 0
+        np.testing.assert_allclose(got[mask], want.depth.numpy()[mask], rtol=1e-5)
+        assert np.array_equal(mask, ~want.hidden.numpy())
+    # Done views are skipped with the same settings; a run without the pass redoes them.
+    assert estimate_scene_depths(scene_dir, out, geometric=True, **kw) == []
+    assert len(estimate_scene_depths(scene_dir, out, **kw)) == V
+    with pytest.raises(InputError, match="geometric"):
+        estimate_scene_depths(scene_dir, out, geometric=True, refine=None, **kw)
+    with pytest.raises(InputError, match="geometric"):
+        estimate_scene_depths(scene_dir, out, geometric=True, shard=(0, 2), **kw)

@@ -145,6 +145,7 @@ def _cmd_depth(args: argparse.Namespace) -> int:
                 overwrite=args.overwrite,
                 dtype=getattr(torch, args.dtype),
                 refine=None if args.refine == "none" else args.refine,
+                geometric=args.geometric,
             )
         except SceneDepthError as e:
             # The views that succeeded still make a workspace: a failed view must
@@ -279,6 +280,12 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         default="patchmatch",
         help="refine the network's depth by PatchMatch at full resolution (default), "
         "or keep the network's output (docs/design.md)",
+    )
+    s.add_argument(
+        "--geometric",
+        action="store_true",
+        help="a second, geometric-consistency PatchMatch pass over the scene's views "
+        "(better depth, about 1.7x the time; not with --shard; docs/design.md)",
     )
     s.add_argument(
         "--colmap-workspace",

@@ -45,7 +45,7 @@ import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import TypedDict
+from typing import NamedTuple, TypedDict
 
 import numpy as np
 import numpy.typing as npt
@@ -54,7 +54,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from gdmvs._version import __version__
-from gdmvs.api import MIN_IMAGE_SIZE, REFINEMENTS, DepthPredictor, world_points
+from gdmvs.api import MIN_IMAGE_SIZE, REFINEMENTS, DepthPredictor, DepthResult, world_points
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
 from gdmvs.fusion import iter_fused_clouds
 from gdmvs.geometry import plane_fit_normals, scale_intrinsics
@@ -75,6 +75,7 @@ from gdmvs.io.pfm import _HEADER as _PFM_HEADER
 from gdmvs.io.scene import SceneFormat
 from gdmvs.metrics import depth_metrics
 from gdmvs.model import GDPoseMVS
+from gdmvs.patchmatch import PatchMatchConfig, patchmatch_refine
 
 __all__ = [
     "FusedFile",
@@ -313,6 +314,112 @@ def _check_camera_fits(scene: Scene, v: int, size: tuple[int, int]) -> None:
         )
 
 
+class _ViewInputs(NamedTuple):
+    """A reference view and its usable sources at the reference's working size."""
+
+    views: list[int]  # the reference first, then its usable sources
+    images: list[npt.NDArray[np.uint8]]  # (h, w, 3) each
+    K: npt.NDArray[np.float64]  # (V, 3, 3) at the working size
+    size: tuple[int, int]  # the reference image's (H, W)
+
+
+def _view_inputs(
+    scene: Scene, ref: int, max_size: int | None, unusable: dict[int, str]
+) -> _ViewInputs:
+    """Load a reference and its sources, resized to the reference's working size.
+
+    ``unusable`` (view -> reason), shared by the views of one run, holds the
+    sources found unreadable so far: each is warned about once, the first
+    time, and skipped without reading it again.
+    """
+    ref_image = load_image(scene.image_paths[ref])
+    _check_camera_fits(scene, ref, ref_image.shape[:2])
+    h0, w0 = ref_image.shape[:2]
+    size = _work_size(h0, w0, max_size)
+    views, images, Ks = [], [], []
+    for v in [ref, *scene.sources[ref]]:
+        if v in unusable:
+            continue
+        try:
+            img = ref_image if v == ref else load_image(scene.image_paths[v])
+            _check_camera_fits(scene, v, img.shape[:2])
+        except (SceneFormatError, OSError) as exc:
+            # A bad source costs the views that use it one source, not their depth.
+            unusable[v] = str(exc)
+            warnings.warn(
+                f"{scene.names[v]}: skipped as a source of every view that uses it: {exc}",
+                stacklevel=4,
+            )
+            continue
+        # Sources of another size (COLMAP scenes mix cameras) are resized to the
+        # reference's working size; K follows exactly.
+        if img.shape[:2] != size:
+            img, K = resize_with_intrinsics(img, scene.K[v], size, "bilinear")
+        else:
+            K = np.array(scene.K[v])
+        if not img.flags.writeable:  # pillow's buffer: torch warns on read-only arrays
+            img = img.copy()
+        views.append(v)
+        images.append(img)
+        Ks.append(K)
+    if len(views) < 2:
+        raise SceneFormatError(scene.image_paths[ref], "no usable source view")
+    return _ViewInputs(views, images, np.stack(Ks), (h0, w0))
+
+
+def _predict(
+    predictor: DepthPredictor,
+    scene: Scene,
+    inputs: _ViewInputs,
+    iters: tuple[int, int] | None,
+    dtype: torch.dtype,
+    refine: str | None,
+) -> DepthResult:
+    """The predictor on one view's inputs (at the working size); a bad camera names the view."""
+    try:
+        return predictor(
+            inputs.images[0],
+            inputs.images[1:],
+            inputs.K,
+            scene.poses[inputs.views],
+            iters=iters,
+            dtype=dtype,
+            refine=refine,
+        )
+    except InputError as exc:
+        # Cameras or images of this view break the conventions: name the view.
+        ref = inputs.views[0]
+        raise SceneFormatError(scene.image_paths[ref], f"cannot estimate its depth: {exc}") from exc
+
+
+def _at_image_size(
+    depth: torch.Tensor,
+    conf: torch.Tensor,
+    seen: torch.Tensor,
+    normals: torch.Tensor | None,
+    size: tuple[int, int],
+) -> tuple[
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.float32] | None,
+]:
+    """Working-size outputs (any device) as numpy at the reference image's ``size``."""
+    depth = depth.detach().to("cpu", torch.float32)
+    conf = conf.detach().to("cpu", torch.float32)
+    seen_np = seen.detach().cpu().numpy()
+    normals_np = None if normals is None else normals.detach().to("cpu", torch.float32).numpy()
+    if depth.shape != size:
+        # Interpolate inverse depth: it is what the network regresses, and it
+        # keeps depth discontinuities from producing far-away mixtures.
+        depth = 1.0 / _to_size(1.0 / depth, size)
+        conf = _to_size(conf, size).clamp(0.0, 1.0)
+        seen_np = resize_with_intrinsics(seen_np, np.eye(3), size, "nearest")[0]
+        if normals_np is not None:  # a normal is a direction: nearest, never a blend
+            normals_np = resize_with_intrinsics(normals_np, np.eye(3), size, "nearest")[0]
+    return depth.numpy(), conf.numpy(), seen_np, normals_np
+
+
 def _predict_view(
     predictor: DepthPredictor,
     scene: Scene,
@@ -331,72 +438,87 @@ def _predict_view(
     """Depth, confidence, "seen" and normals of one reference view at its image's resolution.
 
     Depth, confidence and "seen" are ``(H, W)``; normals ``(H, W, 3)`` in
-    refined runs, else ``None``. ``unusable`` (view -> reason), shared by the
-    views of one run, holds the sources found unreadable so far: each is
-    warned about once, the first time, and skipped without reading it again.
+    refined runs, else ``None``. ``unusable``: see :func:`_view_inputs`.
     """
-    unusable = {} if unusable is None else unusable
-    ref_image = load_image(scene.image_paths[ref])
-    _check_camera_fits(scene, ref, ref_image.shape[:2])
-    h0, w0 = ref_image.shape[:2]
-    size = _work_size(h0, w0, max_size)
-    views, images, Ks = [], [], []
-    for v in [ref, *scene.sources[ref]]:
-        if v in unusable:
-            continue
-        try:
-            img = ref_image if v == ref else load_image(scene.image_paths[v])
-            _check_camera_fits(scene, v, img.shape[:2])
-        except (SceneFormatError, OSError) as exc:
-            # A bad source costs the views that use it one source, not their depth.
-            unusable[v] = str(exc)
-            warnings.warn(
-                f"{scene.names[v]}: skipped as a source of every view that uses it: {exc}",
-                stacklevel=3,
-            )
-            continue
-        # Sources of another size (COLMAP scenes mix cameras) are resized to the
-        # reference's working size; K follows exactly.
-        if img.shape[:2] != size:
-            img, K = resize_with_intrinsics(img, scene.K[v], size, "bilinear")
-        else:
-            K = np.array(scene.K[v])
-        if not img.flags.writeable:  # pillow's buffer: torch warns on read-only arrays
-            img = img.copy()
-        views.append(v)
-        images.append(img)
-        Ks.append(K)
-    if len(views) < 2:
-        raise SceneFormatError(scene.image_paths[ref], "no usable source view")
-    del ref_image
-    try:
-        res = predictor(
-            images[0],
-            images[1:],
-            np.stack(Ks),
-            scene.poses[views],
-            iters=iters,
-            dtype=dtype,
-            refine=refine,
-        )
-    except InputError as exc:
-        # Cameras or images of this view break the conventions: name the view.
-        raise SceneFormatError(scene.image_paths[ref], f"cannot estimate its depth: {exc}") from exc
-    del images
-    depth = res.depth.detach().to("cpu", torch.float32)
-    conf = res.confidence.detach().to("cpu", torch.float32)
+    inputs = _view_inputs(scene, ref, max_size, {} if unusable is None else unusable)
+    res = _predict(predictor, scene, inputs, iters, dtype, refine)
     assert res.seen is not None
-    seen = res.seen.detach().cpu().numpy()
-    normals = None if res.normals is None else res.normals.detach().to("cpu", torch.float32).numpy()
-    if depth.shape != (h0, w0):
-        # Interpolate inverse depth: it is what the network regresses, and it
-        # keeps depth discontinuities from producing far-away mixtures.
-        depth = 1.0 / _to_size(1.0 / depth, (h0, w0))
-        conf = _to_size(conf, (h0, w0)).clamp(0.0, 1.0)
-        seen = resize_with_intrinsics(seen, np.eye(3), (h0, w0), "nearest")[0]
-        if normals is not None:  # a normal is a direction: nearest, never a blend
-            normals = resize_with_intrinsics(normals, np.eye(3), (h0, w0), "nearest")[0]
-    return depth.numpy(), conf.numpy(), seen, normals
+    return _at_image_size(res.depth, res.confidence, res.seen, res.normals, inputs.size)
+
+
+class _FirstPass(NamedTuple):
+    """One view's first pass at its working size, kept for the geometric pass."""
+
+    depth: torch.Tensor  # (h, w) refined depth, positive everywhere
+    known: torch.Tensor  # (h, w) bool: some source saw it (its depth is a match, not a fill)
+    confidence: torch.Tensor  # (h, w) the network's
+
+
+def _first_pass(
+    predictor: DepthPredictor,
+    scene: Scene,
+    v: int,
+    max_size: int | None,
+    iters: tuple[int, int] | None,
+    dtype: torch.dtype,
+    unusable: dict[int, str],
+) -> _FirstPass:
+    inputs = _view_inputs(scene, v, max_size, unusable)
+    net = _predict(predictor, scene, inputs, iters, dtype, None)
+    images, K, poses = _tensors(inputs, scene, net.depth.device)
+    with torch.autocast(images.device.type, enabled=False):
+        pm = patchmatch_refine(images, K, poses, net.depth.float(), net.confidence.float())
+    return _FirstPass(pm.depth, ~pm.hidden, net.confidence.float())
+
+
+def _tensors(
+    inputs: _ViewInputs, scene: Scene, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    images = torch.from_numpy(np.stack(inputs.images)).permute(0, 3, 1, 2).float() / 255
+    K = torch.from_numpy(inputs.K).float()
+    poses = torch.from_numpy(np.asarray(scene.poses[inputs.views], np.float64))
+    return images.to(device), K.to(device), poses.to(device)
+
+
+def _depth_to_size(first: _FirstPass, size: tuple[int, int]) -> torch.Tensor:
+    """A source's first-pass depth at another working size, 0 where unknown or unseen."""
+    inv = torch.where(first.known, 1.0 / first.depth, torch.zeros_like(first.depth))
+    if tuple(inv.shape) == size:
+        return torch.where(first.known, first.depth, torch.zeros_like(first.depth))
+    inv = _to_size(inv, size)
+    known = _to_size(first.known.float(), size) > 0.999
+    return torch.where(known, 1.0 / inv.clamp_min(1e-30), torch.zeros_like(inv))
+
+
+def _geometric_view(
+    scene: Scene,
+    v: int,
+    first: dict[int, _FirstPass],
+    max_size: int | None,
+    unusable: dict[int, str],
+) -> tuple[
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.float32] | None,
+]:
+    """View ``v`` refined again against its sources' first passes (at its image's size)."""
+    inputs = _view_inputs(scene, v, max_size, unusable)
+    own = first[v]
+    images, K, poses = _tensors(inputs, scene, own.depth.device)
+    size = (images.shape[-2], images.shape[-1])
+    empty = torch.zeros(size, device=own.depth.device)
+    src = [_depth_to_size(first[s], size) if s in first else empty for s in inputs.views[1:]]
+    cfg = PatchMatchConfig()
+    with torch.autocast(images.device.type, enabled=False):
+        r = patchmatch_refine(
+            images, K, poses, own.depth, own.confidence, cfg.replace(iters=cfg.geometric_iters),
+            source_depths=torch.stack(src),
+        )  # fmt: skip
+    # As estimate_depth's refined confidence: the match where matched, else the network's.
+    hidden_conf = torch.where(r.hidden, torch.zeros_like(own.confidence), own.confidence)
+    conf = torch.where(r.matched, (1.0 - r.cost).clamp(0.0, 1.0), hidden_conf)
+    return _at_image_size(r.depth, conf, ~r.hidden, r.normals, inputs.size)
 
 
 def _paths(out: Path, key: str) -> tuple[Path, Path, Path]:
@@ -487,6 +609,7 @@ def estimate_scene_depths(
     overwrite: bool = False,
     dtype: torch.dtype = torch.float32,
     refine: str | None = "patchmatch",
+    geometric: bool = False,
 ) -> list[str]:
     """Estimate the depth of every view of a scene folder and write it to ``out_dir``.
 
@@ -534,6 +657,13 @@ def estimate_scene_depths(
         overwrite: redo every view, whatever exists.
         dtype: the networks' precision (see :func:`gdmvs.estimate_depth`).
         refine: ``"patchmatch"`` or ``None``, as in :func:`gdmvs.estimate_depth`.
+        geometric: with ``refine="patchmatch"``, a second, geometric-consistency
+            pass (:func:`gdmvs.patchmatch.geometric_consistency_pass`): every
+            view to do and its sources get a first pass (network, then
+            PatchMatch), kept in memory, then each view to do is refined again
+            against its sources' first passes and written (about 1.7x the
+            time of a refined run; docs/design.md). The whole scene is one
+            worker's: not with ``shard``.
 
     Returns:
         The image names of the views written by this call (skipped views not
@@ -585,12 +715,18 @@ def estimate_scene_depths(
         iters = (int(iters[0]), int(iters[1]))
     if refine not in REFINEMENTS:
         raise InputError("refine", "'patchmatch' or None", repr(refine))
+    if geometric and refine != "patchmatch":
+        raise InputError("geometric", "refine='patchmatch' with it", f"refine={refine!r}")
     # Leniently: a view whose cams file is broken fails alone, after the others.
     scene = load_scene(scene_dir, format=format, num_src=num_src, strict=False)
     keys = _scene_keys(scene)
     out = Path(out_dir)
     mine = shard_views(len(scene), shard)
     rank, world = shard if shard is not None else _world_rank()
+    if geometric and world > 1:
+        raise InputError(
+            "geometric", "one worker for the whole scene (no shard)", f"{world} workers"
+        )
     _remove_stale_temporaries(out, [keys[v] for v in mine])
 
     written: list[str] = []
@@ -619,6 +755,8 @@ def estimate_scene_depths(
         "dtype": str(dtype).removeprefix("torch."),
         "refine": refine,
     }
+    if geometric:  # only then: records of earlier runs stay valid
+        sett["geometric"] = True
     todo = []
     file_digests: dict[int, bytes] = {}
     inputs = {v: _inputs_digest(scene, v, file_digests) for v in runnable}
@@ -647,11 +785,26 @@ def estimate_scene_depths(
 
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     unusable: dict[int, str] = {}  # sources that failed to load, warned about once
+    first: dict[int, _FirstPass] = {}
+    first_failed: dict[int, str] = {}
+    if geometric:  # every view to do, and its sources, first
+        need = sorted({*todo, *(s for v in todo for s in scene.sources[v] if scene.sources[s])})
+        for v in tqdm(need, desc="depth, first pass", unit="view", disable=not progress):
+            try:
+                first[v] = _first_pass(pred, scene, v, max_size, iters, dtype, unusable)
+            except (SceneFormatError, InputError, OSError) as exc:
+                first_failed[v] = str(exc)
+        desc = "depth, geometric pass"
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
         try:
-            depth, conf, seen, normals = _predict_view(
-                pred, scene, v, max_size, iters, dtype, refine, unusable
-            )
+            if v in first_failed:
+                raise SceneFormatError(scene.image_paths[v], first_failed[v])
+            if geometric:
+                depth, conf, seen, normals = _geometric_view(scene, v, first, max_size, unusable)
+            else:
+                depth, conf, seen, normals = _predict_view(
+                    pred, scene, v, max_size, iters, dtype, refine, unusable
+                )
         except (SceneFormatError, InputError, OSError) as exc:
             failed.append((scene.names[v], str(exc)))
             continue
