@@ -314,6 +314,15 @@ def _check_camera_fits(scene: Scene, v: int, size: tuple[int, int]) -> None:
         )
 
 
+_ViewOutputs = tuple[
+    npt.NDArray[np.float32],  # depth (H, W)
+    npt.NDArray[np.float32],  # confidence (H, W)
+    npt.NDArray[np.bool_],  # seen (H, W)
+    npt.NDArray[np.float32] | None,  # normals (H, W, 3) of refined runs
+]
+"""What one view's estimate writes, at the reference image's resolution."""
+
+
 class _ViewInputs(NamedTuple):
     """A reference view and its usable sources at the reference's working size."""
 
@@ -398,12 +407,7 @@ def _at_image_size(
     seen: torch.Tensor,
     normals: torch.Tensor | None,
     size: tuple[int, int],
-) -> tuple[
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.bool_],
-    npt.NDArray[np.float32] | None,
-]:
+) -> _ViewOutputs:
     """Working-size outputs (any device) as numpy at the reference image's ``size``."""
     depth = depth.detach().to("cpu", torch.float32)
     conf = conf.detach().to("cpu", torch.float32)
@@ -429,12 +433,7 @@ def _predict_view(
     dtype: torch.dtype = torch.float32,
     refine: str | None = "patchmatch",
     unusable: dict[int, str] | None = None,
-) -> tuple[
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.bool_],
-    npt.NDArray[np.float32] | None,
-]:
+) -> _ViewOutputs:
     """Depth, confidence, "seen" and normals of one reference view at its image's resolution.
 
     Depth, confidence and "seen" are ``(H, W)``; normals ``(H, W, 3)`` in
@@ -496,12 +495,7 @@ def _geometric_view(
     first: dict[int, _FirstPass],
     max_size: int | None,
     unusable: dict[int, str],
-) -> tuple[
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.bool_],
-    npt.NDArray[np.float32] | None,
-]:
+) -> _ViewOutputs:
     """View ``v`` refined again against its sources' first passes (at its image's size)."""
     inputs = _view_inputs(scene, v, max_size, unusable)
     own = first[v]
