@@ -42,6 +42,7 @@ __all__ = [
     "inverse_pose",
     "lam_from_depth",
     "match_from_depth",
+    "match_from_lam",
     "pixel_grid",
     "plane_fit_normals",
     "point_rays",
@@ -628,6 +629,28 @@ def match_from_depth(
     return p[..., :2] / z_safe.unsqueeze(-1), z
 
 
+def match_from_lam(lam: Tensor, lines: EpipolarLines) -> Tensor:
+    """The source pixel ``origin + lam * direction`` of each position along the lines.
+
+    Args:
+        lam: ``(*, N)`` positions along the lines, in pixels.
+        lines: the :class:`EpipolarLines` (``origin``, ``direction`` ``(*, N, 2)``).
+
+    Returns:
+        ``(*, N, 2)`` source pixels.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 50], [0, 100, 40], [0, 0, 1]])
+        >>> T = torch.eye(4); T[:3, 3] = torch.tensor([-0.1, 0.0, 0.0])
+        >>> lines = epipolar_lines(torch.tensor([[50.0, 40.0]]), K, K, T, 80, 100)
+        >>> lines.origin, lines.direction
+        (tensor([[49.5000, 40.0000]]), tensor([[1., 0.]]))
+        >>> match_from_lam(torch.tensor([-4.5]), lines)
+        tensor([[45., 40.]])
+    """
+    return lines.origin + lam.unsqueeze(-1) * lines.direction
+
+
 def depth_from_lam(lam: Tensor, lines: EpipolarLines, K_src: Tensor) -> tuple[Tensor, Tensor]:
     """Depths of the match ``origin + lam * direction`` (eq. 3-4).
 
@@ -647,8 +670,7 @@ def depth_from_lam(lam: Tensor, lines: EpipolarLines, K_src: Tensor) -> tuple[Te
         >>> depth_from_lam(torch.tensor([-4.5]), lines, K)[0]
         tensor([2.])
     """
-    pix = lines.origin + lam.unsqueeze(-1) * lines.direction
-    return depth_from_match(pix, lines.ray, lines.t, K_src)
+    return depth_from_match(match_from_lam(lam, lines), lines.ray, lines.t, K_src)
 
 
 def lam_from_depth(

@@ -31,6 +31,20 @@ __all__ = [
     "search_initial_depth",
 ]
 
+# The pose embedding's input (Sec. 3.4) is kept bounded so that a point at the
+# camera, or one behind a source, cannot blow up the MLP: inverse depths (in
+# scene-scale units, the scene about 1 across) are clamped to [0, 100], a
+# source depth is taken as at least 1/100 of the scene, and the match, in
+# image-normalised coordinates [-1, 1], to [-2, 2] (one image beyond each side).
+_MAX_INVERSE_DEPTH = 100.0
+_MIN_SOURCE_DEPTH = 1e-2
+_MAX_MATCH_NORMALISED = 2.0
+# The global search's soft-argmax window (samples either side of the best) and
+# its temperature's initial value: correlations of unit-scale features, times 10,
+# give a softmax that is peaked but still trains (a learned parameter after that).
+SEARCH_WINDOW = 2
+_SEARCH_LOG_TEMPERATURE_INIT = math.log(10.0)
+
 
 @dataclass
 class ModelOutput:
@@ -100,7 +114,7 @@ def _fp32(x: Tensor) -> AbstractContextManager[None]:
 
 
 def fuse_sources(
-    lam: Tensor, st: _Stage, logit: Tensor, prev: Tensor
+    lam: Tensor, geo: _Stage, logit: Tensor, prev: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Fuse per-source matches into one reference depth (Sec. 3.5).
 
@@ -111,7 +125,7 @@ def fuse_sources(
 
     Args:
         lam: ``(B, S, N)`` positions along the epipolar lines, inside the segments.
-        st: the stage's geometry.
+        geo: the stage's geometry.
         logit: ``(B, S, N)`` fusion logits.
         prev: ``(B, N)`` the previous depth.
 
@@ -119,8 +133,8 @@ def fuse_sources(
         ``(depth, inv, weight, seen)``: ``(B, N)`` fused depth and its inverse,
         ``(B, S, N)`` the fusion weights and ``(B, N)`` bool, seen by a source.
     """
-    d_src, _ = G.depth_from_lam(lam, st.lines, st.K_src)
-    ok = st.valid & (d_src > 0) & torch.isfinite(d_src)
+    d_src, _ = G.depth_from_lam(lam, geo.lines, geo.K_src)
+    ok = geo.valid & (d_src > 0) & torch.isfinite(d_src)
     d_src = torch.where(ok, d_src, prev.unsqueeze(1).expand_as(d_src))
     weight = masked_softmax(logit, ok, dim=1)
     inv = (weight / d_src).sum(1)
@@ -129,13 +143,13 @@ def fuse_sources(
     return 1.0 / inv, inv, weight, seen
 
 
-def _seen(st: _Stage, lam: Tensor) -> Tensor:
+def _seen(geo: _Stage, lam: Tensor) -> Tensor:
     """``(B, N)``: some source has the pixel's match inside its image (and in front)."""
-    h, w = st.size
-    match = st.lines.origin + lam.unsqueeze(-1) * st.lines.direction
+    h, w = geo.size
+    match = G.match_from_lam(lam, geo.lines)
     inside = (match[..., 0] >= -0.5) & (match[..., 0] <= w - 0.5)
     inside &= (match[..., 1] >= -0.5) & (match[..., 1] <= h - 0.5)
-    return (inside & st.valid).any(1)
+    return (inside & geo.valid).any(1)
 
 
 def pose_static(ref_T_src: Tensor, N: int) -> Tensor:
@@ -149,12 +163,12 @@ def pose_static(ref_T_src: Tensor, N: int) -> Tensor:
 
 
 def pose_features(
-    st: _Stage, depth: Tensor, lam: Tensor, ref_T_src: Tensor, static: Tensor
+    geo: _Stage, depth: Tensor, lam: Tensor, ref_T_src: Tensor, static: Tensor
 ) -> Tensor:
     """The 3D pose embedding's input per pixel and source (Sec. 3.4), ``(B, S, N, 12)``.
 
     Args:
-        st: the stage's geometry.
+        geo: the stage's geometry.
         depth: ``(B, N)`` current reference depth (scene-scale units).
         lam: ``(B, S, N)`` current positions.
         ref_T_src: ``(B, S, 4, 4)`` source-to-reference transforms.
@@ -165,15 +179,15 @@ def pose_features(
         coordinates, clamped reference and source inverse depths, and the two
         unit rays to the 3D point.
     """
-    h, w = st.size
-    match = st.lines.origin + lam.unsqueeze(-1) * st.lines.direction
+    h, w = geo.size
+    match = G.match_from_lam(lam, geo.lines)
     size = torch.tensor([w, h], dtype=match.dtype, device=match.device)
-    match_n = (2 * (match + 0.5) / size - 1).clamp(-2, 2)
+    match_n = (2 * (match + 0.5) / size - 1).clamp(-_MAX_MATCH_NORMALISED, _MAX_MATCH_NORMALISED)
     d_ref = depth[:, None].expand_as(lam)
-    _, d_src = G.match_from_depth(d_ref, st.lines.ray, st.lines.t, st.K_src)
-    inv_r = (1.0 / d_ref).clamp(0, 100)
-    inv_s = (1.0 / d_src.clamp_min(1e-2)).clamp(0, 100)
-    r0, ri = G.point_rays(st.pix.expand(*lam.shape, 2), d_ref, st.K_ref, ref_T_src)
+    _, d_src = G.match_from_depth(d_ref, geo.lines.ray, geo.lines.t, geo.K_src)
+    inv_r = (1.0 / d_ref).clamp(0, _MAX_INVERSE_DEPTH)
+    inv_s = (1.0 / d_src.clamp_min(_MIN_SOURCE_DEPTH)).clamp(0, _MAX_INVERSE_DEPTH)
+    r0, ri = G.point_rays(geo.pix.expand(*lam.shape, 2), d_ref, geo.K_ref, ref_T_src)
     return torch.cat([static, match_n, inv_r[..., None], inv_s[..., None], r0, ri], dim=-1)
 
 
@@ -184,7 +198,7 @@ def search_initial_depth(
     K_src: Tensor,
     max_samples: int,
     temperature: Tensor,
-    window: int = 2,
+    window: int = SEARCH_WINDOW,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Range-free global initialisation: soft-argmax of the correlation along each segment.
 
@@ -238,7 +252,7 @@ def search_initial_depth(
         t=init.lines.t.unsqueeze(-2),
     )
     d_samples, _ = G.depth_from_match(
-        lines.origin + lam.unsqueeze(-1) * lines.direction,
+        G.match_from_lam(lam, lines),
         lines.ray,
         lines.t,
         K_src[..., None, :, :],
@@ -323,7 +337,9 @@ class GDPoseMVS(nn.Module):
         self.fine = _StageNet(f, cfg, last=True)
         # Log of the correlation temperature of the global search (init="search").
         self.search_log_temp = (
-            nn.Parameter(torch.tensor(math.log(10.0))) if cfg.init == "search" else None
+            nn.Parameter(torch.tensor(_SEARCH_LOG_TEMPERATURE_INIT))
+            if cfg.init == "search"
+            else None
         )
 
     def forward(
@@ -350,7 +366,7 @@ class GDPoseMVS(nn.Module):
         cfg = self.config
         B, V, _, H, W = images.shape
         n_c, n_f = iters if iters is not None else (cfg.coarse.iters, cfg.fine.iters)
-        every = self.training if return_all is None else return_all
+        all_iterations = self.training if return_all is None else return_all
 
         # Scale normalisation (docs/design.md): the network runs in units of the mean baseline.
         with _fp32(images):
@@ -373,8 +389,10 @@ class GDPoseMVS(nn.Module):
         c16, c4 = _per_sample(self.cnet, x.reshape(B, V, 3, Hp, Wp)[:, 0])
 
         with _fp32(images):
-            st_c = self._geometry(K, src_T_ref, 16, Hp // 16, Wp // 16)
-            init = G.initial_depth(st_c.pix, st_c.K_ref, st_c.K_src, src_T_ref, *st_c.size)
+            coarse_geo = self._geometry(K, src_T_ref, 16, Hp // 16, Wp // 16)
+            init = G.initial_depth(
+                coarse_geo.pix, coarse_geo.K_ref, coarse_geo.K_src, src_T_ref, *coarse_geo.size
+            )
             depth0 = init.depth  # (B, N)
             search = None
             if self.search_log_temp is not None:
@@ -383,21 +401,23 @@ class GDPoseMVS(nn.Module):
                     f[:, 0],
                     f[:, 1:],
                     init,
-                    st_c.K_src,
+                    coarse_geo.K_src,
                     cfg.init_samples,
                     self.search_log_temp.exp(),
                 )
                 s = scale[:, None, None, None]
-                search = InitSearch(logits, d_samples * s, init.valid, st_c.size)
+                search = InitSearch(logits, d_samples * s, init.valid, coarse_geo.size)
 
-        coarse_up, _, _, _ = self._stage(self.coarse, st_c, f16, c16, depth0, ref_T_src, n_c, every)
+        coarse_up, _, _, _ = self._stage(
+            self.coarse, coarse_geo, f16, c16, depth0, ref_T_src, n_c, all_iterations
+        )
         with _fp32(images):
-            st_f = self._geometry(K, src_T_ref, 4, Hp // 4, Wp // 4)
+            fine_geo = self._geometry(K, src_T_ref, 4, Hp // 4, Wp // 4)
         depth_c = coarse_up[-1].detach().reshape(B, -1)
         fine_up, fine_hidden, mask, seen = self._stage(
-            self.fine, st_f, f4, c4, depth_c, ref_T_src, n_f, every
+            self.fine, fine_geo, f4, c4, depth_c, ref_T_src, n_f, all_iterations
         )
-        seen_full = stride_nearest(seen.reshape(B, *st_f.size), 4, (H, W))
+        seen_full = stride_nearest(seen.reshape(B, *fine_geo.size), 4, (H, W))
         conf = self.fine.update.confidence(fine_hidden)
         conf = convex_upsample(conf, mask, 4) if mask is not None else stride_upsample(conf, 4)
         conf_logits = conf[:, 0, :H, :W].float()
@@ -410,7 +430,7 @@ class GDPoseMVS(nn.Module):
             confidence_logits=conf_logits,
             coarse_depths=[d[:, :h4, :w4] * s for d in coarse_up],
             fine_depths=fine,
-            init_depth=(depth0.reshape(B, *st_c.size) * s)[:, :h16, :w16],
+            init_depth=(depth0.reshape(B, *coarse_geo.size) * s)[:, :h16, :w16],
             scale=scale,
             search=search,
             seen=seen_full,
@@ -435,13 +455,13 @@ class GDPoseMVS(nn.Module):
     def _stage(
         self,
         net: _StageNet,
-        st: _Stage,
+        geo: _Stage,
         feats: Tensor,
         ctx: Tensor,
         depth: Tensor,
         ref_T_src: Tensor,
         iters: int,
-        every: bool,
+        all_iterations: bool,
     ) -> tuple[list[Tensor], Tensor, Tensor | None, Tensor]:
         """Run one stage.
 
@@ -449,40 +469,40 @@ class GDPoseMVS(nn.Module):
             The x4-upsampled depths, the fused hidden state, the last upsampling
             mask and ``(B, N)`` whether some source sees each pixel.
         """
-        sc = net.stage
+        stage_cfg = net.stage
         B, S = ref_T_src.shape[:2]
-        h, w = st.size
+        h, w = geo.size
         N = h * w
         feats = feats.reshape(B, S + 1, *feats.shape[1:])
-        cost = EpipolarCost(feats[:, 0], feats[:, 1:], sc.levels, sc.radius)
-        hid, cxt = ctx[:, : sc.hidden_dim], ctx[:, sc.hidden_dim :]
-        hidden = torch.tanh(hid).repeat_interleave(S, dim=0)
-        context = torch.relu(cxt).repeat_interleave(S, dim=0)
+        cost = EpipolarCost(feats[:, 0], feats[:, 1:], stage_cfg.levels, stage_cfg.radius)
+        hidden_init, context_init = ctx[:, : stage_cfg.hidden_dim], ctx[:, stage_cfg.hidden_dim :]
+        hidden = torch.tanh(hidden_init).repeat_interleave(S, dim=0)
+        context = torch.relu(context_init).repeat_interleave(S, dim=0)
         disp_hidden = (
-            torch.zeros(B * S, sc.disp_dim, h, w, dtype=hidden.dtype, device=hidden.device)
+            torch.zeros(B * S, stage_cfg.disp_dim, h, w, dtype=hidden.dtype, device=hidden.device)
             if self.config.use_disparity_hidden
             else None
         )
         dtype = feats.dtype
-        validf = st.valid.to(dtype).reshape(B * S, 1, h, w)
+        validf = geo.valid.to(dtype).reshape(B * S, 1, h, w)
         with _fp32(feats):
-            lam0 = G.lam_from_depth(depth[:, None], st.lines, st.K_src, st.lam_lo, st.lam_hi)
+            lam0 = G.lam_from_depth(depth[:, None], geo.lines, geo.K_src, geo.lam_lo, geo.lam_hi)
         static = pose_static(ref_T_src, N) if self.config.use_pose_embedding else None
 
         outputs: list[Tensor] = []
         mask: Tensor | None = None
-        fused_h = torch.tanh(hid)
+        fused_h = torch.tanh(hidden_init)
         lam_new = lam0
         for k in range(iters):
             # Positions and cost (float32 geometry).
             with _fp32(feats):
                 d = depth.detach()
-                lam = G.lam_from_depth(d[:, None], st.lines, st.K_src, st.lam_lo, st.lam_hi)
+                lam = G.lam_from_depth(d[:, None], geo.lines, geo.K_src, geo.lam_lo, geo.lam_hi)
                 flow = lam - lam0  # eq. 1
-                corr = cost(st.lines.origin, st.lines.direction, lam)  # (B, S, LM, N)
-                pose = pose_features(st, d, lam, ref_T_src, static) if static is not None else None
+                corr = cost(geo.lines.origin, geo.lines.direction, lam)  # (B, S, LM, N)
+                pose = pose_features(geo, d, lam, ref_T_src, static) if static is not None else None
             # Encode, attend, update.
-            unc = uncertainty(corr, sc.levels) if self.config.use_uncertainty else None
+            unc = uncertainty(corr, stage_cfg.levels) if self.config.use_uncertainty else None
             flow_in = torch.cat(
                 [(flow / self.config.flow_scale).reshape(B * S, 1, h, w).to(dtype), validf], dim=1
             )
@@ -505,21 +525,21 @@ class GDPoseMVS(nn.Module):
             # Fuse the sources (float32), then upsample.
             with _fp32(feats):
                 lam_new = torch.minimum(
-                    torch.maximum(lam + delta.float().reshape(B, S, N), st.lam_lo), st.lam_hi
+                    torch.maximum(lam + delta.float().reshape(B, S, N), geo.lam_lo), geo.lam_hi
                 )
                 depth, inv, weight, seen = fuse_sources(
-                    lam_new, st, logit.float().reshape(B, S, N), depth
+                    lam_new, geo, logit.float().reshape(B, S, N), depth
                 )
-            wh = weight.to(hidden.dtype).reshape(B, S, 1, h, w)
-            fused_h = (wh * hidden.reshape(B, S, -1, h, w)).sum(1)
+            weight_map = weight.to(hidden.dtype).reshape(B, S, 1, h, w)
+            fused_h = (weight_map * hidden.reshape(B, S, -1, h, w)).sum(1)
             fused_h = torch.where(
                 seen.reshape(B, 1, h, w), fused_h, hidden.reshape(B, S, -1, h, w).mean(1)
             )
-            if every or k == iters - 1:
+            if all_iterations or k == iters - 1:
                 mask = net.update.upsample_mask(fused_h)
                 up = convex_upsample(inv.reshape(B, 1, h, w), mask.float(), 4)
                 outputs.append(1.0 / up[:, 0])
         if iters == 0:
             up = stride_upsample(1.0 / depth.reshape(B, 1, h, w).float(), 4)
             outputs.append(1.0 / up[:, 0])
-        return outputs, fused_h, mask, _seen(st, lam_new)
+        return outputs, fused_h, mask, _seen(geo, lam_new)

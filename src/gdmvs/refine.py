@@ -21,6 +21,9 @@ __all__ = [
     "uncertainty",
 ]
 
+# RAFT's scale of the convex-upsampling mask logits (Teed and Deng, ECCV 2020).
+UPSAMPLE_MASK_SCALE = 0.25
+
 
 def uncertainty(cost: Tensor, levels: int) -> Tensor:
     """Variance-based uncertainty ``U = 1 - sigmoid(sum_m (V_m - mean V)^2)`` (eq. 6), per level.
@@ -210,9 +213,13 @@ class UpdateBlock(nn.Module):
         return h, delta, logit
 
     def upsample_mask(self, h: Tensor) -> Tensor:
-        """``(B, hidden, h, w) -> (B, 9 16, h, w)`` convex-upsampling logits, scaled by 0.25."""
+        """``(B, hidden, h, w) -> (B, 9 16, h, w)`` convex-upsampling logits.
+
+        Scaled by :data:`UPSAMPLE_MASK_SCALE` (RAFT's 0.25, which keeps the
+        initial softmax over the 3x3 neighbours nearly uniform).
+        """
         out: Tensor = self.mask(h)
-        return 0.25 * out
+        return UPSAMPLE_MASK_SCALE * out
 
     def confidence(self, h: Tensor) -> Tensor:
         """``(B, hidden, h, w) -> (B, 1, h, w)`` confidence logits."""
