@@ -24,6 +24,7 @@ from unittest import mock
 
 import gdmvs.api
 import gdmvs.data.synthetic as syn
+import gdmvs.data.synthetic.render as syn_render
 from gdmvs import DepthPredictor
 
 
@@ -35,7 +36,7 @@ def main() -> None:
         default=[1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 0.1, 0.2],
     )  # fmt: skip
     args = p.parse_args()
-    draw = syn._cameras
+    draw = syn_render._cameras  # render_scene draws its cameras with it
 
     def beside_the_reference(ratio: float | None):  # type: ignore[no-untyped-def]
         def cameras(seed, rig, h, w, n):  # type: ignore[no-untyped-def]
@@ -56,7 +57,7 @@ def main() -> None:
     for ratio in [None, *args.ratios]:
         sums = {"network": 0.0, "refined": 0.0, "without": 0.0}
         for seed in seeds:
-            with mock.patch.object(syn, "_cameras", beside_the_reference(ratio)):
+            with mock.patch.object(syn_render, "_cameras", beside_the_reference(ratio)):
                 s = syn.render_scene(seed, 256, 320, 5)
             runs = (("network", None, 5), ("refined", "patchmatch", 5), ("without", None, 4))
             for key, refine, views in runs:

@@ -11,16 +11,19 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-import gdmvs.data.synthetic as synth
 from gdmvs.data.synthetic import (
     HELDOUT_FIRST_SEED,
     SCALE_RANGE,
     SyntheticDataset,
     SyntheticScene,
+    _common,
+    cameras,
     heldout_scenes,
+    raycast,
     render_batch,
     render_scene,
 )
+from gdmvs.data.synthetic import scene as scene_mod
 from gdmvs.errors import InputError
 
 H, W = 48, 64
@@ -240,8 +243,8 @@ def test_depth_matches_a_float64_brute_force_ray_cast() -> None:
     """
     for seed, rig in ((0, "ring"), (1, "forward"), (2, "ring"), (3, "forward")):
         s = scene(seed, rig)
-        cams = synth._cameras(seed, rig, H, W, max(4, synth._MIN_CAMERAS))
-        geometry = synth._build_scene(seed, cams)
+        cams = cameras._cameras(seed, rig, H, W, max(4, _common._MIN_CAMERAS))
+        geometry = scene_mod._build_scene(seed, cams)
         as64 = {
             f.name: getattr(geometry, f.name).double()
             for f in dataclasses.fields(geometry)
@@ -258,7 +261,7 @@ def test_depth_matches_a_float64_brute_force_ray_cast() -> None:
         pix = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(1, -1, 3)
         dirs = (pix @ torch.linalg.inv(K).transpose(1, 2)) @ R  # R^T K^-1 [u, v, 1]
         origins = -(R.transpose(1, 2) @ t[..., None])[..., 0] / s.scale
-        depth, _ = synth._cast_brute(geometry64, origins, dirs)
+        depth, _ = raycast._cast_brute(geometry64, origins, dirs)
         rel = (s.depths.double().reshape(4, -1) / (depth * s.scale) - 1).abs()
         assert float((rel < 1e-5).double().mean()) > 0.999, (seed, rig)
 
