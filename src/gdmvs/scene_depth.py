@@ -43,6 +43,7 @@ import json
 import os
 import re
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import NamedTuple, TypedDict
@@ -693,24 +694,7 @@ def estimate_scene_depths(
         >>> len(estimate_scene_depths(root / "scene", root / "out", model=net, progress=False))
         3
     """
-    if max_size is not None and (
-        isinstance(max_size, bool)
-        or not isinstance(max_size, int | np.integer)
-        or max_size < MIN_IMAGE_SIZE
-    ):
-        raise InputError("max_size", f"an int >= {MIN_IMAGE_SIZE} or None", repr(max_size))
-    if iters is not None:
-        try:
-            ok = len(iters) == 2 and all(int(i) == i and i >= 0 for i in iters)
-        except TypeError:
-            ok = False
-        if not ok:
-            raise InputError("iters", "(coarse, fine) iteration counts, each >= 0", repr(iters))
-        iters = (int(iters[0]), int(iters[1]))
-    if refine not in REFINEMENTS:
-        raise InputError("refine", "'patchmatch' or None", repr(refine))
-    if geometric and refine != "patchmatch":
-        raise InputError("geometric", "refine='patchmatch' with it", f"refine={refine!r}")
+    iters = _check_run_args(max_size, iters, refine, geometric)
     # Leniently: a view whose cams file is broken fails alone, after the others.
     scene = load_scene(scene_dir, format=format, num_src=num_src, strict=False)
     keys = _scene_keys(scene)
@@ -751,9 +735,81 @@ def estimate_scene_depths(
     }
     if geometric:  # only then: records of earlier runs stay valid
         sett["geometric"] = True
-    todo = []
     file_digests: dict[int, bytes] = {}
     inputs = {v: _inputs_digest(scene, v, file_digests) for v in runnable}
+    todo = _plan(scene, out, keys, runnable, sett, inputs, overwrite)
+    if not todo:
+        return _finished(written, failed)
+
+    desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
+    unusable: dict[int, str] = {}  # sources that failed to load, warned about once
+    first: dict[int, _FirstPass] = {}
+    first_failed: dict[int, str] = {}
+    if geometric:  # every view to do, and its sources, first
+        first, first_failed = _first_passes(
+            pred, scene, todo, max_size, iters, dtype, unusable, progress
+        )
+        desc = "depth, geometric pass"
+    for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
+        try:
+            if v in first_failed:
+                raise SceneFormatError(scene.image_paths[v], first_failed[v])
+            if geometric:
+                depth, conf, seen, normals = _geometric_view(scene, v, first, max_size, unusable)
+            else:
+                depth, conf, seen, normals = _predict_view(
+                    pred, scene, v, max_size, iters, dtype, refine, unusable
+                )
+        except (SceneFormatError, InputError, OSError) as exc:
+            failed.append((scene.names[v], str(exc)))
+            continue
+        _write_view(out, keys[v], scene, v, sett, inputs[v], depth, conf, seen, normals)
+        written.append(scene.names[v])
+    return _finished(written, failed)
+
+
+def _check_run_args(
+    max_size: int | None, iters: tuple[int, int] | None, refine: str | None, geometric: bool
+) -> tuple[int, int] | None:
+    """:func:`estimate_scene_depths`' argument checks; ``iters`` as ints."""
+    if max_size is not None and (
+        isinstance(max_size, bool)
+        or not isinstance(max_size, int | np.integer)
+        or max_size < MIN_IMAGE_SIZE
+    ):
+        raise InputError("max_size", f"an int >= {MIN_IMAGE_SIZE} or None", repr(max_size))
+    checked = None
+    if iters is not None:
+        try:
+            ok = len(iters) == 2 and all(int(i) == i and i >= 0 for i in iters)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise InputError("iters", "(coarse, fine) iteration counts, each >= 0", repr(iters))
+        checked = (int(iters[0]), int(iters[1]))
+    if refine not in REFINEMENTS:
+        raise InputError("refine", "'patchmatch' or None", repr(refine))
+    if geometric and refine != "patchmatch":
+        raise InputError("geometric", "refine='patchmatch' with it", f"refine={refine!r}")
+    return checked
+
+
+def _plan(
+    scene: Scene,
+    out: Path,
+    keys: list[str],
+    runnable: list[int],
+    sett: Mapping[str, object],
+    inputs: dict[int, str],
+    overwrite: bool,
+) -> list[int]:
+    """The views to (re)do: the resume rules of :func:`estimate_scene_depths`.
+
+    A view is done when its depth and confidence exist with a record of the
+    same settings and inputs (its preview, if deleted, is redrawn); one done
+    with the same settings but other inputs is redone with a warning.
+    """
+    todo = []
     changed: list[str] = []  # done before, with these settings, but other inputs
     for v in runnable:
         depth_path, conf_path, preview_path = _paths(out, keys[v])
@@ -772,59 +828,66 @@ def estimate_scene_depths(
             f"{len(changed)} view(s) redone: their cameras, images or sources changed "
             f"since they were written ({', '.join(changed[:5])}"
             f"{', ...' if len(changed) > 5 else ''})",
-            stacklevel=2,
+            stacklevel=3,
         )
-    if not todo:
-        return _finished(written, failed)
+    return todo
 
-    desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
-    unusable: dict[int, str] = {}  # sources that failed to load, warned about once
+
+def _first_passes(
+    pred: DepthPredictor,
+    scene: Scene,
+    todo: list[int],
+    max_size: int | None,
+    iters: tuple[int, int] | None,
+    dtype: torch.dtype,
+    unusable: dict[int, str],
+    progress: bool,
+) -> tuple[dict[int, _FirstPass], dict[int, str]]:
+    """The geometric pass's first passes: every view to do and its sources (with sources)."""
+    need = sorted({*todo, *(s for v in todo for s in scene.sources[v] if scene.sources[s])})
     first: dict[int, _FirstPass] = {}
-    first_failed: dict[int, str] = {}
-    if geometric:  # every view to do, and its sources, first
-        need = sorted({*todo, *(s for v in todo for s in scene.sources[v] if scene.sources[s])})
-        for v in tqdm(need, desc="depth, first pass", unit="view", disable=not progress):
-            try:
-                first[v] = _first_pass(pred, scene, v, max_size, iters, dtype, unusable)
-            except (SceneFormatError, InputError, OSError) as exc:
-                first_failed[v] = str(exc)
-        desc = "depth, geometric pass"
-    for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
+    failed: dict[int, str] = {}
+    for v in tqdm(need, desc="depth, first pass", unit="view", disable=not progress):
         try:
-            if v in first_failed:
-                raise SceneFormatError(scene.image_paths[v], first_failed[v])
-            if geometric:
-                depth, conf, seen, normals = _geometric_view(scene, v, first, max_size, unusable)
-            else:
-                depth, conf, seen, normals = _predict_view(
-                    pred, scene, v, max_size, iters, dtype, refine, unusable
-                )
+            first[v] = _first_pass(pred, scene, v, max_size, iters, dtype, unusable)
         except (SceneFormatError, InputError, OSError) as exc:
-            failed.append((scene.names[v], str(exc)))
-            continue
-        depth = np.where(seen, depth, 0.0).astype(np.float32)  # no source, no depth
-        depth_path, conf_path, preview_path = _paths(out, keys[v])
-        # Depth last: its presence (with the confidence and the record) marks the view as done.
-        save_image(preview_path, _preview(depth))
-        save_image(_mask_path(out, keys[v]), np.where(seen, 255, 0).astype(np.uint8))
-        record = {
-            "image": scene.names[v],
-            "gdmvs_version": __version__,
-            "settings": sett,
-            "sources": [scene.names[j] for j in scene.sources[v]],
-            "inputs": inputs[v],
-        }
-        with atomic_write(_meta_path(out, keys[v])) as tmp:
-            tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
-        write_pfm(conf_path, conf)
-        normal_path = _normal_path(out, keys[v])
-        if normals is not None:
-            write_pfm(normal_path, np.where(seen[..., None], normals, 0.0))
-        else:
-            normal_path.unlink(missing_ok=True)  # not this run's: never mix runs
-        write_pfm(depth_path, depth)
-        written.append(scene.names[v])
-    return _finished(written, failed)
+            failed[v] = str(exc)
+    return first, failed
+
+
+def _write_view(
+    out: Path,
+    key: str,
+    scene: Scene,
+    v: int,
+    sett: Mapping[str, object],
+    inputs: str,
+    depth: npt.NDArray[np.float32],
+    conf: npt.NDArray[np.float32],
+    seen: npt.NDArray[np.bool_],
+    normals: npt.NDArray[np.float32] | None,
+) -> None:
+    """Write one view's outputs, each atomically, depth last: its presence marks the view done."""
+    depth = np.where(seen, depth, 0.0).astype(np.float32)  # no source, no depth
+    depth_path, conf_path, preview_path = _paths(out, key)
+    save_image(preview_path, _preview(depth))
+    save_image(_mask_path(out, key), np.where(seen, 255, 0).astype(np.uint8))
+    record = {
+        "image": scene.names[v],
+        "gdmvs_version": __version__,
+        "settings": sett,
+        "sources": [scene.names[j] for j in scene.sources[v]],
+        "inputs": inputs,
+    }
+    with atomic_write(_meta_path(out, key)) as tmp:
+        tmp.write_text(json.dumps(record, indent=1, sort_keys=True))
+    write_pfm(conf_path, conf)
+    normal_path = _normal_path(out, key)
+    if normals is not None:
+        write_pfm(normal_path, np.where(seen[..., None], normals, 0.0))
+    else:
+        normal_path.unlink(missing_ok=True)  # not this run's: never mix runs
+    write_pfm(depth_path, depth)
 
 
 def _finished(written: list[str], failed: list[tuple[str, str]]) -> list[str]:
