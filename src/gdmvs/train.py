@@ -242,6 +242,7 @@ def search_loss(logits: Tensor, depth: Tensor, valid: Tensor, gt: Tensor) -> Ten
 def sequence_loss(
     out: ModelOutput,
     gt: Tensor,
+    *,
     gamma: float = 0.9,
     conf_weight: float = 0.1,
     loss: str = "inverse",
@@ -571,11 +572,11 @@ def train(
         loss, parts = sequence_loss(
             output,
             batch["depths"][:, 0],
-            cfg.gamma,
-            cfg.conf_weight,
-            cfg.loss,
-            cfg.weighting,
-            cfg.search_weight,
+            gamma=cfg.gamma,
+            conf_weight=cfg.conf_weight,
+            loss=cfg.loss,
+            weighting=cfg.weighting,
+            search_weight=cfg.search_weight,
         )
         opt.zero_grad(set_to_none=True)
         torch.autograd.backward(loss)
