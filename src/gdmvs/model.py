@@ -143,6 +143,33 @@ def fuse_sources(
     return 1.0 / inv, inv, weight, seen
 
 
+def _attend(
+    net: _StageNet, disp: Tensor, pose: Tensor | None, shape: tuple[int, int, int, int]
+) -> Tensor:
+    """Multi-view disparity attention over the sources' encodings (Sec. 3.4), if the stage has it.
+
+    Inference runs the attention's token-wise steps in chunks (less memory).
+    """
+    if net.mda is None:
+        return disp
+    B, S, h, w = shape
+    tokens = disp.reshape(B, S, -1, h * w).transpose(-1, -2)
+    chunk = None if torch.is_grad_enabled() else INFERENCE_CHUNK
+    tokens = net.mda(tokens, (h, w), pose, chunk)
+    out: Tensor = tokens.transpose(-1, -2).reshape(B * S, -1, h, w)
+    return out
+
+
+def _fuse_hidden(
+    hidden: Tensor, weight: Tensor, seen: Tensor, shape: tuple[int, int, int, int]
+) -> Tensor:
+    """The sources' hidden states fused by the fusion weights; their mean where none sees."""
+    B, S, h, w = shape
+    per_source = hidden.reshape(B, S, -1, h, w)
+    fused = (weight.to(hidden.dtype).reshape(B, S, 1, h, w) * per_source).sum(1)
+    return torch.where(seen.reshape(B, 1, h, w), fused, per_source.mean(1))
+
+
 def _seen(geo: _Stage, lam: Tensor) -> Tensor:
     """``(B, N)``: some source has the pixel's match inside its image (and in front)."""
     h, w = geo.size
@@ -452,6 +479,31 @@ class GDPoseMVS(nn.Module):
         lo, hi = torch.where(valid, lo, zero), torch.where(valid, hi, zero)
         return _Stage(lines, lo, hi, valid, K_ref, K_src, pix, (h, w))
 
+    def _encode(
+        self,
+        net: _StageNet,
+        corr: Tensor,
+        flow_in: Tensor,
+        disp_hidden: Tensor | None,
+        shape: tuple[int, int, int, int],
+    ) -> tuple[Tensor, Tensor | None]:
+        """The disparity encoder on each source's cost, uncertainty and flow (Sec. 3.3).
+
+        Sources are independent in the encoder and the update: at inference
+        they run one at a time (:func:`_per_sample`), which bounds the temporaries.
+        """
+        B, S, h, w = shape
+        dtype = flow_in.dtype
+        unc = uncertainty(corr, net.stage.levels) if self.config.use_uncertainty else None
+        out: tuple[Tensor, Tensor | None] = _per_sample(
+            net.encoder,
+            corr.reshape(B * S, -1, h, w).to(dtype),
+            unc.reshape(B * S, -1, h, w).to(dtype) if unc is not None else None,
+            flow_in,
+            disp_hidden,
+        )
+        return out
+
     def _stage(
         self,
         net: _StageNet,
@@ -502,25 +554,11 @@ class GDPoseMVS(nn.Module):
                 corr = cost(geo.lines.origin, geo.lines.direction, lam)  # (B, S, LM, N)
                 pose = pose_features(geo, d, lam, ref_T_src, static) if static is not None else None
             # Encode, attend, update.
-            unc = uncertainty(corr, stage_cfg.levels) if self.config.use_uncertainty else None
             flow_in = torch.cat(
                 [(flow / self.config.flow_scale).reshape(B * S, 1, h, w).to(dtype), validf], dim=1
             )
-            # Sources are independent in the encoder and the update: at inference
-            # they run one at a time (_per_sample), which bounds the temporaries.
-            disp, disp_hidden = _per_sample(
-                net.encoder,
-                corr.reshape(B * S, -1, h, w).to(dtype),
-                unc.reshape(B * S, -1, h, w).to(dtype) if unc is not None else None,
-                flow_in,
-                disp_hidden,
-            )
-            if net.mda is not None:
-                tokens = disp.reshape(B, S, -1, N).transpose(-1, -2)
-                # Inference runs the attention's token-wise steps in chunks (less memory).
-                chunk = None if torch.is_grad_enabled() else INFERENCE_CHUNK
-                tokens = net.mda(tokens, (h, w), pose, chunk)
-                disp = tokens.transpose(-1, -2).reshape(B * S, -1, h, w)
+            disp, disp_hidden = self._encode(net, corr, flow_in, disp_hidden, (B, S, h, w))
+            disp = _attend(net, disp, pose, (B, S, h, w))
             hidden, delta, logit = _per_sample(net.update, hidden, disp, context, flow_in)
             # Fuse the sources (float32), then upsample.
             with _fp32(feats):
@@ -530,11 +568,7 @@ class GDPoseMVS(nn.Module):
                 depth, inv, weight, seen = fuse_sources(
                     lam_new, geo, logit.float().reshape(B, S, N), depth
                 )
-            weight_map = weight.to(hidden.dtype).reshape(B, S, 1, h, w)
-            fused_h = (weight_map * hidden.reshape(B, S, -1, h, w)).sum(1)
-            fused_h = torch.where(
-                seen.reshape(B, 1, h, w), fused_h, hidden.reshape(B, S, -1, h, w).mean(1)
-            )
+            fused_h = _fuse_hidden(hidden, weight, seen, (B, S, h, w))
             if all_iterations or k == iters - 1:
                 mask = net.update.upsample_mask(fused_h)
                 up = convex_upsample(inv.reshape(B, 1, h, w), mask.float(), 4)
