@@ -866,27 +866,7 @@ def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth, co
     assert (ws / "stereo" / "fusion.cfg").read_text().split() == names
 
     fused = tmp_path / "fused.ply"
-    run = subprocess.run(
-        [
-            colmap,
-            "stereo_fusion",
-            "--workspace_path",
-            str(ws),
-            "--workspace_format",
-            "COLMAP",
-            "--input_type",
-            "geometric",
-            "--output_path",
-            str(fused),
-            "--StereoFusion.min_num_pixels",
-            "3",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert run.returncode == 0, run.stdout + run.stderr
-    cloud = read_ply(fused)["xyz"]
+    cloud = _stereo_fusion(colmap, ws, fused, "--StereoFusion.min_num_pixels", "3")
     assert len(cloud) > 1000
     m = pointcloud_metrics(cloud, _world_points(synth, 1), threshold=0.01)
     # Ground-truth depth in, so COLMAP's fused points lie on the true surface, up to its
@@ -909,10 +889,10 @@ def test_colmap_dense_workspace_round_trip_and_stereo_fusion(tmp_path, synth, co
     assert np.median(dist) < 0.05  # on the true surface (depths about 4), up to smoothing
 
 
-def _stereo_fusion(colmap: str, ws: Path, ply: Path) -> np.ndarray:
-    """``colmap stereo_fusion`` with COLMAP's defaults on a workspace; the fused points."""
+def _stereo_fusion(colmap: str, ws: Path, ply: Path, *options: str) -> np.ndarray:
+    """``colmap stereo_fusion`` on a workspace (COLMAP's defaults but ``options``); its points."""
     cmd = [colmap, "stereo_fusion", "--workspace_path", str(ws), "--workspace_format", "COLMAP"]
-    cmd += ["--input_type", "geometric", "--output_path", str(ply)]
+    cmd += ["--input_type", "geometric", "--output_path", str(ply), *options]
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
     return read_ply(ply)["xyz"]
@@ -1064,3 +1044,21 @@ def test_geometric_scene_run_is_each_views_second_pass(tmp_path, synth, weights)
         estimate_scene_depths(scene_dir, out, geometric=True, refine=None, **kw)
     with pytest.raises(InputError, match="geometric"):
         estimate_scene_depths(scene_dir, out, geometric=True, shard=(0, 2), **kw)
+
+
+def test_geometric_first_pass_drops_weak_sources_as_estimate_depth_does(tmp_path, synth, weights):
+    """The refinement beside the network sees the sources the network keeps."""
+    import dataclasses
+
+    from gdmvs.scene_depth import _first_pass
+
+    poses = synth.poses.clone()
+    poses[4] = poses[0]
+    poses[4, 0, 3] += 1e-3  # beside the reference: far below 5% of the longest baseline
+    scene_dir = make_scene(tmp_path / "scene", dataclasses.replace(synth, poses=poses), "mvsnet")
+    scene = load_scene(scene_dir, num_src=4)
+    assert 4 in scene.sources[0]
+    pred = DepthPredictor(weights=weights, device="cpu")
+    with pytest.warns(UserWarning, match="dropping source"):
+        first = _first_pass(pred, scene, 0, None, ITERS, torch.float32, {})
+    assert first.views[0] == 0 and 4 not in first.views and len(first.views) == 4

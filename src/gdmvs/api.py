@@ -21,7 +21,7 @@ from torch import Tensor
 from gdmvs.errors import InputError, InputTypeError, check_finite
 from gdmvs.geometry import camera_centers, inverse_pose, pixel_grid, transform_points, unproject
 from gdmvs.model import GDPoseMVS
-from gdmvs.patchmatch import PatchMatchConfig, patchmatch_refine
+from gdmvs.patchmatch import PatchMatchConfig, PatchMatchResult, patchmatch_refine
 from gdmvs.sampling import stride_upsample
 from gdmvs.weights import load_model
 
@@ -593,6 +593,16 @@ def _check_refine(refine: object, patchmatch: object) -> None:
         raise InputError("patchmatch", "no settings when refine=None", "a PatchMatchConfig")
 
 
+def _refined_confidence(result: PatchMatchResult, network_confidence: Tensor) -> Tensor:
+    """A refined result's ``(H, W)`` confidence (docs/api.md, ``DepthResult``).
+
+    ``1 - cost`` where the refinement matched, the network's where the window
+    had no texture, 0 where no source sees the pixel.
+    """
+    unmatched = torch.where(result.hidden, torch.zeros_like(network_confidence), network_confidence)
+    return torch.where(result.matched, (1.0 - result.cost).clamp(0.0, 1.0), unmatched)
+
+
 def _refine(
     images: Tensor,
     K: Tensor,
@@ -612,14 +622,7 @@ def _refine(
             for b in range(images.shape[0])
         ]
         conf = torch.stack(
-            [
-                torch.where(
-                    r.matched,
-                    (1.0 - r.cost).clamp(0.0, 1.0),
-                    torch.where(r.hidden, torch.zeros_like(c), c),
-                )
-                for r, c in zip(outs, confidence, strict=True)
-            ]
+            [_refined_confidence(r, c) for r, c in zip(outs, confidence, strict=True)]
         )
         seen = torch.stack([~r.hidden for r in outs])
     return torch.stack([r.depth for r in outs]), conf, seen, torch.stack([r.normals for r in outs])

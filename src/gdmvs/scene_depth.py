@@ -55,7 +55,16 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from gdmvs._version import __version__
-from gdmvs.api import MIN_IMAGE_SIZE, REFINEMENTS, DepthPredictor, DepthResult, world_points
+from gdmvs.api import (
+    MIN_IMAGE_SIZE,
+    REFINEMENTS,
+    DepthPredictor,
+    DepthResult,
+    _in_reference_frame,
+    _refined_confidence,
+    _useful_sources,
+    world_points,
+)
 from gdmvs.errors import GdmvsError, InputError, InputTypeError
 from gdmvs.fusion import iter_fused_clouds
 from gdmvs.geometry import plane_fit_normals, scale_intrinsics
@@ -452,6 +461,7 @@ class _FirstPass(NamedTuple):
     depth: torch.Tensor  # (h, w) refined depth, positive everywhere
     known: torch.Tensor  # (h, w) bool: some source saw it (its depth is a match, not a fill)
     confidence: torch.Tensor  # (h, w) the network's
+    views: list[int]  # the reference and the sources it used (weak ones dropped)
 
 
 def _first_pass(
@@ -463,12 +473,30 @@ def _first_pass(
     dtype: torch.dtype,
     unusable: dict[int, str],
 ) -> _FirstPass:
-    inputs = _view_inputs(scene, v, max_size, unusable)
+    inputs = _without_weak_sources(_view_inputs(scene, v, max_size, unusable), scene)
     net = _predict(predictor, scene, inputs, iters, dtype, None)
     images, K, poses = _tensors(inputs, scene, net.depth.device)
     with torch.autocast(images.device.type, enabled=False):
         pm = patchmatch_refine(images, K, poses, net.depth.float(), net.confidence.float())
-    return _FirstPass(pm.depth, ~pm.hidden, net.confidence.float())
+    return _FirstPass(pm.depth, ~pm.hidden, net.confidence.float(), inputs.views)
+
+
+def _without_weak_sources(inputs: _ViewInputs, scene: Scene) -> _ViewInputs:
+    """The inputs less the sources ``estimate_depth`` drops (baseline below ``WEAK_BASELINE``).
+
+    The network drops them itself; the refinement run beside it here must see
+    the same sources (the same rule, warned about the same way).
+    """
+    P = torch.from_numpy(np.asarray(scene.poses[inputs.views], np.float64))[None]
+    keep = [0, *_useful_sources(_in_reference_frame(P))]
+    return _pick(inputs, keep)
+
+
+def _pick(inputs: _ViewInputs, idx: list[int]) -> _ViewInputs:
+    """The inputs of the views at positions ``idx`` (0, the reference, first)."""
+    return _ViewInputs(
+        [inputs.views[i] for i in idx], [inputs.images[i] for i in idx], inputs.K[idx], inputs.size
+    )
 
 
 def _tensors(
@@ -482,10 +510,9 @@ def _tensors(
 
 def _depth_to_size(first: _FirstPass, size: tuple[int, int]) -> torch.Tensor:
     """A source's first-pass depth at another working size, 0 where unknown or unseen."""
-    inv = torch.where(first.known, 1.0 / first.depth, torch.zeros_like(first.depth))
-    if tuple(inv.shape) == size:
+    if tuple(first.depth.shape) == size:
         return torch.where(first.known, first.depth, torch.zeros_like(first.depth))
-    inv = _to_size(inv, size)
+    inv = _to_size(torch.where(first.known, 1.0 / first.depth, torch.zeros_like(first.depth)), size)
     known = _to_size(first.known.float(), size) > 0.999
     return torch.where(known, 1.0 / inv.clamp_min(1e-30), torch.zeros_like(inv))
 
@@ -498,8 +525,12 @@ def _geometric_view(
     unusable: dict[int, str],
 ) -> _ViewOutputs:
     """View ``v`` refined again against its sources' first passes (at its image's size)."""
-    inputs = _view_inputs(scene, v, max_size, unusable)
     own = first[v]
+    inputs = _view_inputs(scene, v, max_size, unusable)
+    # The sources of the first pass (weak ones dropped there, warned about once).
+    inputs = _pick(inputs, [i for i, u in enumerate(inputs.views) if u in own.views])
+    if len(inputs.views) < 2:
+        raise SceneFormatError(scene.image_paths[v], "no usable source view")
     images, K, poses = _tensors(inputs, scene, own.depth.device)
     size = (images.shape[-2], images.shape[-1])
     empty = torch.zeros(size, device=own.depth.device)
@@ -510,9 +541,7 @@ def _geometric_view(
             images, K, poses, own.depth, own.confidence, cfg.replace(iters=cfg.geometric_iters),
             source_depths=torch.stack(src),
         )  # fmt: skip
-    # As estimate_depth's refined confidence: the match where matched, else the network's.
-    hidden_conf = torch.where(r.hidden, torch.zeros_like(own.confidence), own.confidence)
-    conf = torch.where(r.matched, (1.0 - r.cost).clamp(0.0, 1.0), hidden_conf)
+    conf = _refined_confidence(r, own.confidence)  # as estimate_depth's refined results
     return _at_image_size(r.depth, conf, ~r.hidden, r.normals, inputs.size)
 
 
@@ -744,7 +773,7 @@ def estimate_scene_depths(
     desc = "depth" if world == 1 else f"depth [{rank}/{world}]"
     unusable: dict[int, str] = {}  # sources that failed to load, warned about once
     first: dict[int, _FirstPass] = {}
-    first_failed: dict[int, str] = {}
+    first_failed: dict[int, Exception] = {}
     if geometric:  # every view to do, and its sources, first
         first, first_failed = _first_passes(
             pred, scene, todo, max_size, iters, dtype, unusable, progress
@@ -753,7 +782,7 @@ def estimate_scene_depths(
     for v in tqdm(todo, desc=desc, unit="view", disable=not progress):
         try:
             if v in first_failed:
-                raise SceneFormatError(scene.image_paths[v], first_failed[v])
+                raise first_failed[v]
             if geometric:
                 depth, conf, seen, normals = _geometric_view(scene, v, first, max_size, unusable)
             else:
@@ -842,16 +871,16 @@ def _first_passes(
     dtype: torch.dtype,
     unusable: dict[int, str],
     progress: bool,
-) -> tuple[dict[int, _FirstPass], dict[int, str]]:
+) -> tuple[dict[int, _FirstPass], dict[int, Exception]]:
     """The geometric pass's first passes: every view to do and its sources (with sources)."""
     need = sorted({*todo, *(s for v in todo for s in scene.sources[v] if scene.sources[s])})
     first: dict[int, _FirstPass] = {}
-    failed: dict[int, str] = {}
+    failed: dict[int, Exception] = {}
     for v in tqdm(need, desc="depth, first pass", unit="view", disable=not progress):
         try:
             first[v] = _first_pass(pred, scene, v, max_size, iters, dtype, unusable)
         except (SceneFormatError, InputError, OSError) as exc:
-            failed[v] = str(exc)
+            failed[v] = exc
     return first, failed
 
 
