@@ -466,6 +466,177 @@ def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> int:
     return int(meta["step"])
 
 
+# What log.csv holds, one row per optimiser step (held-out metrics on scoring steps only).
+LOG_FIELDS = (
+    "step",
+    "epoch",
+    "lr",
+    "loss",
+    "coarse_0",
+    "fine_last",
+    "confidence",
+    "search",
+    "abs_rel",
+    "delta_1.05",
+    "seconds",
+)
+
+
+@dataclass
+class _Run:
+    """What a training run is built from: the model, its optimiser and data, the files."""
+
+    cfg: TrainConfig
+    device: torch.device
+    dist: _Dist
+    model: GDPoseMVS
+    net: nn.Module  # the model, wrapped in DistributedDataParallel when distributed
+    opt: torch.optim.Optimizer
+    dataset: torch.utils.data.Dataset[dict[str, Tensor]]
+    heldout: list[Any]
+    out: Path
+    step: int  # optimiser steps taken so far
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / "checkpoint.safetensors"
+
+    @property
+    def optimizer_path(self) -> Path:
+        return self.out / "optimizer.safetensors"
+
+    @property
+    def log_path(self) -> Path:
+        return self.out / "log.csv"
+
+
+def _build(cfg: TrainConfig, resume: bool) -> _Run:
+    """Device, processes, model (fresh, initialised or resumed), optimiser, data, held-out set."""
+    device = _device(cfg)
+    dist = _Dist(device)
+    if cfg.batch_size % dist.world:
+        raise ValueError(
+            f"batch_size: expected a multiple of the world size {dist.world}, got {cfg.batch_size}"
+        )
+    out = Path(cfg.out)
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    torch.manual_seed(cfg.seed)
+    model_cfg: ModelConfig = cfg.model or preset(cfg.preset)
+    model = load_model(out / "checkpoint.safetensors") if resume else GDPoseMVS(model_cfg)
+    if cfg.init_weights and not resume:
+        _load_matching(model, cfg.init_weights)
+    model = model.to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step = _load_optimizer(opt, out / "optimizer.safetensors") if resume else 0
+    net: nn.Module = model
+    if dist.enabled:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    dataset = _make_dataset(cfg)
+    heldout: list[Any] = []
+    if dist.main and cfg.eval_scenes:
+        from gdmvs.data.synthetic import heldout_scenes
+
+        heldout = heldout_scenes(cfg.eval_scenes, cfg.height, cfg.width, cfg.num_views)
+    return _Run(cfg, device, dist, model, net, opt, dataset, heldout, out, step)
+
+
+def _loader(run: _Run, stop: int) -> torch.utils.data.DataLoader[dict[str, Tensor]]:
+    """The batches of steps ``run.step .. stop - 1``, this rank's slice of each.
+
+    The batch order is a pure function of the step, so workers and resumes see the same data.
+    """
+    cfg, dist = run.cfg, run.dist
+    n_items = len(run.dataset)  # type: ignore[arg-type]
+    order = [_batch_indices(cfg, n_items, k, dist.rank, dist.world) for k in range(run.step, stop)]
+    return torch.utils.data.DataLoader(
+        run.dataset,
+        batch_sampler=order,
+        num_workers=cfg.num_workers,
+        collate_fn=_collate,
+        pin_memory=run.device.type == "cuda",
+        persistent_workers=False,
+    )
+
+
+def _step(run: _Run, batch: dict[str, Tensor]) -> dict[str, float]:
+    """One optimiser step on ``batch``: forward, sequence loss, backward, clip, update.
+
+    Returns:
+        The loss parts (``sequence_loss``'s second output).
+    """
+    cfg = run.cfg
+    for group in run.opt.param_groups:
+        group["lr"] = _lr(cfg, run.step)
+    batch = {k: v.to(run.device, non_blocking=True) for k, v in batch.items()}
+    with torch.autocast(run.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+        output = run.net(
+            batch["images"], batch["K"], batch["poses"], iters=cfg.iters, return_all=True
+        )
+    loss, parts = sequence_loss(
+        output,
+        batch["depths"][:, 0],
+        gamma=cfg.gamma,
+        conf_weight=cfg.conf_weight,
+        loss=cfg.loss,
+        weighting=cfg.weighting,
+        search_weight=cfg.search_weight,
+    )
+    run.opt.zero_grad(set_to_none=True)
+    torch.autograd.backward(loss)
+    torch.nn.utils.clip_grad_norm_(run.model.parameters(), cfg.grad_clip)
+    run.opt.step()
+    run.step += 1
+    return parts
+
+
+def _start_log(run: _Run, resume: bool) -> None:
+    """Write log.csv's header, unless a resumed run appends to its log."""
+    if run.dist.main and not (resume and run.log_path.exists()):
+        with run.log_path.open("w", newline="") as f:
+            csv.writer(f).writerow(LOG_FIELDS)
+
+
+def _log(run: _Run, parts: dict[str, float], metrics: dict[str, float], seconds: float) -> None:
+    """Append the step just taken to log.csv (``LOG_FIELDS``)."""
+    cfg, step = run.cfg, run.step
+    row = [
+        step,
+        (step - 1) // cfg.steps_per_epoch,
+        _lr(cfg, step - 1),
+        parts["loss"],
+        parts.get("coarse_0", float("nan")),
+        parts.get(f"fine_{cfg.iters[1] - 1}", float("nan")),
+        parts["confidence"],
+        parts.get("search", ""),
+        metrics.get("abs_rel", ""),
+        metrics.get("delta_1.05", ""),
+        round(seconds, 2),
+    ]
+    with run.log_path.open("a", newline="") as f:
+        csv.writer(f).writerow(row)
+
+
+def _checkpoint(run: _Run) -> None:
+    """Save the model (with its provenance) and the optimiser, to resume from this step."""
+    cfg = run.cfg
+    prov = {
+        "train_config": dataclasses.asdict(cfg),
+        "step": run.step,
+        "epoch": run.step / cfg.steps_per_epoch,
+    }
+    save_model(run.model, run.checkpoint_path, metadata=prov)
+    _save_optimizer(run.opt, run.step, run.optimizer_path)
+
+
+def _due(every: int, step: int, stop: int) -> bool:
+    """Whether a hook that runs every ``every`` steps (0: never) and at the end runs now."""
+    return (every > 0 and step % every == 0) or step == stop
+
+
 def train(
     cfg: TrainConfig,
     resume: bool = False,
@@ -475,10 +646,16 @@ def train(
 ) -> GDPoseMVS:
     """Train a model; write checkpoints, a CSV log and the final weights under ``cfg.out``.
 
+    The recipe: ``_build`` (model, optimiser, data), then for each batch
+    ``_step`` and the hooks: ``on_step``, scoring on the held-out scenes
+    (every ``cfg.eval_every`` steps and at the end), ``_log`` and
+    ``_checkpoint`` (every ``cfg.checkpoint_every`` steps, at each epoch's
+    end and at the end); rank 0 alone scores, logs and saves.
+
     Files in ``cfg.out``: ``train_config.json``, ``checkpoint.safetensors``
     (model + config + provenance) with ``optimizer.safetensors`` beside it,
-    ``log.csv`` (step, epoch, lr, loss parts, held-out metrics, seconds) and
-    ``final.safetensors``.
+    ``log.csv`` (``LOG_FIELDS``: step, epoch, lr, loss parts, held-out
+    metrics, seconds since this process started) and ``final.safetensors``.
 
     Args:
         cfg: the run's configuration.
@@ -491,141 +668,38 @@ def train(
     Returns:
         The trained model (unwrapped), in train mode.
     """
-    device = _device(cfg)
-    dist = _Dist(device)
-    if cfg.batch_size % dist.world:
-        raise ValueError(
-            f"batch_size: expected a multiple of the world size {dist.world}, got {cfg.batch_size}"
-        )
-    out = Path(cfg.out)
-    if dist.main:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-    ckpt, opt_path, log_path = (
-        out / "checkpoint.safetensors",
-        out / "optimizer.safetensors",
-        out / "log.csv",
-    )
-
-    torch.manual_seed(cfg.seed)
-    model_cfg: ModelConfig = cfg.model or preset(cfg.preset)
-    model = load_model(ckpt) if resume else GDPoseMVS(model_cfg)
-    if cfg.init_weights and not resume:
-        _load_matching(model, cfg.init_weights)
-    model = model.to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step = _load_optimizer(opt, opt_path) if resume else 0
-    net: nn.Module = model
-    if dist.enabled:
-        net = nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None
-        )
-
-    dataset = _make_dataset(cfg)
-    n_items = len(dataset)  # type: ignore[arg-type]
+    run = _build(cfg, resume)
     total = cfg.epochs * cfg.steps_per_epoch
     stop = min(total, max_steps) if max_steps is not None else total
-    heldout: list[Any] = []
-    if dist.main and cfg.eval_scenes:
-        from gdmvs.data.synthetic import heldout_scenes
-
-        heldout = heldout_scenes(cfg.eval_scenes, cfg.height, cfg.width, cfg.num_views)
-    fields = [
-        "step",
-        "epoch",
-        "lr",
-        "loss",
-        "coarse_0",
-        "fine_last",
-        "confidence",
-        "search",
-        "abs_rel",
-        "delta_1.05",
-        "seconds",
-    ]
-    if dist.main and not (resume and log_path.exists()):
-        with log_path.open("w", newline="") as f:
-            csv.writer(f).writerow(fields)
-
+    _start_log(run, resume)
+    main = run.dist.main
     bar = tqdm(
-        total=stop, initial=step, disable=not (progress and dist.main), desc="train", unit="step"
+        total=stop, initial=run.step, disable=not (progress and main), desc="train", unit="step"
     )
-    # The batch order is a pure function of the step, so workers and resumes see the same data.
-    order = [_batch_indices(cfg, n_items, k, dist.rank, dist.world) for k in range(step, stop)]
-    loader = torch.utils.data.DataLoader(
-        dataset,
-        batch_sampler=order,
-        num_workers=cfg.num_workers,
-        collate_fn=_collate,
-        pin_memory=device.type == "cuda",
-        persistent_workers=False,
-    )
+    every = cfg.checkpoint_every or cfg.steps_per_epoch
     t0 = time.time()
-    for batch in loader:
-        for group in opt.param_groups:
-            group["lr"] = _lr(cfg, step)
-        batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
-            output = net(
-                batch["images"], batch["K"], batch["poses"], iters=cfg.iters, return_all=True
-            )
-        loss, parts = sequence_loss(
-            output,
-            batch["depths"][:, 0],
-            gamma=cfg.gamma,
-            conf_weight=cfg.conf_weight,
-            loss=cfg.loss,
-            weighting=cfg.weighting,
-            search_weight=cfg.search_weight,
-        )
-        opt.zero_grad(set_to_none=True)
-        torch.autograd.backward(loss)
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        step += 1
+    for batch in _loader(run, stop):
+        parts = _step(run, batch)
         bar.update(1)
         bar.set_postfix(loss=f"{parts['loss']:.4f}")
         if on_step is not None:
-            on_step(step, model)
-        if not dist.main:
+            on_step(run.step, run.model)
+        if not main:
             continue
-        end_epoch = step % cfg.steps_per_epoch == 0
         metrics: dict[str, float] = {}
-        if heldout and ((cfg.eval_every and step % cfg.eval_every == 0) or step == stop):
-            metrics = evaluate(model, heldout, device, cfg.bf16)
-        with log_path.open("a", newline="") as f:
-            fine_last = parts.get(f"fine_{cfg.iters[1] - 1}", float("nan"))
-            row = [
-                step,
-                (step - 1) // cfg.steps_per_epoch,
-                _lr(cfg, step - 1),
-                parts["loss"],
-                parts.get("coarse_0", float("nan")),
-                fine_last,
-                parts["confidence"],
-                parts.get("search", ""),
-                metrics.get("abs_rel", ""),
-                metrics.get("delta_1.05", ""),
-                round(time.time() - t0, 2),
-            ]
-            csv.writer(f).writerow(row)
-        every = cfg.checkpoint_every or cfg.steps_per_epoch
-        if step % every == 0 or end_epoch or step == stop:
-            prov = {
-                "train_config": dataclasses.asdict(cfg),
-                "step": step,
-                "epoch": step / cfg.steps_per_epoch,
-            }
-            save_model(model, ckpt, metadata=prov)
-            _save_optimizer(opt, step, opt_path)
+        if run.heldout and _due(cfg.eval_every, run.step, stop):
+            metrics = evaluate(run.model, run.heldout, run.device, cfg.bf16)
+        _log(run, parts, metrics, time.time() - t0)
+        if _due(every, run.step, stop) or run.step % cfg.steps_per_epoch == 0:
+            _checkpoint(run)
     bar.close()
-    if dist.main and step == total:
+    if main and run.step == total:
         save_model(
-            model,
-            out / "final.safetensors",
-            metadata={"train_config": dataclasses.asdict(cfg), "step": step},
+            run.model,
+            run.out / "final.safetensors",
+            metadata={"train_config": dataclasses.asdict(cfg), "step": run.step},
         )
-    if dist.enabled:
+    if run.dist.enabled:
         torch.distributed.barrier()
-    dist.close()
-    return model
+    run.dist.close()
+    return run.model
