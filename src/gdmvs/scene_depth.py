@@ -1023,64 +1023,87 @@ def write_colmap_workspace(
     Returns:
         The image names written (those with a depth map).
     """
-    import shutil
-
-    from gdmvs.io import write_colmap_text
-
     scene = load_scene(scene_dir, format=format)
-    root, conf_dir = _depth_folder(depth_dir)
-    out_root = root.parent if root.name == DEPTH_DIR else root
+    maps = _DepthMaps.of(depth_dir)
     ws = Path(workspace)
     keys = _scene_keys(scene)
-    sizes, names, points = [], [], []
-    for v, key in enumerate(keys):
-        depth_path = root / f"{key}.pfm"
-        if not depth_path.is_file():
-            continue
-        depth = read_pfm(depth_path).astype(np.float32)
-        mask_path = _mask_path(out_root, key)
-        if mask_path.is_file():
-            depth = np.where(load_image(mask_path)[..., 0] > 127, depth, 0.0)
-        conf_path = conf_dir / f"{key}.pfm" if conf_dir is not None else None
-        if min_confidence is not None and conf_path is not None and conf_path.is_file():
-            depth = np.where(read_pfm(conf_path) >= min_confidence, depth, 0.0)
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-        name = scene.names[v]
-        write_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", depth)
-        normal_path = _normal_path(out_root, key)
-        if normal_path.is_file():
-            n_cam = read_pfm(normal_path).astype(np.float64)
-        else:
-            d64 = torch.from_numpy(depth.astype(np.float64))
-            K64 = torch.from_numpy(np.array(scene.K[v], np.float64))
-            n_cam = plane_fit_normals(d64, K64, **WORKSPACE_NORMALS).numpy()
-        normals = np.where(depth[..., None] > 0, n_cam, 0.0)
-        write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
-        dest = ws / "images" / name
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(scene.image_paths[v], dest)
-        sizes.append(depth.shape)
-        names.append(name)
-        points.append(_sample_points(depth, np.asarray(scene.K[v]), np.asarray(scene.poses[v])))
-    if not names:
-        raise SceneFormatError(root, "no depth map of this scene's views")
-    index = [scene.names.index(n) for n in names]
+    views = maps.views(keys)
+    if not views:
+        raise SceneFormatError(maps.depth, "no depth map of this scene's views")
+    depths = [_write_workspace_view(scene, maps, v, keys[v], ws, min_confidence) for v in views]
+    _write_workspace_model(scene, views, depths, ws)
+    return [scene.names[v] for v in views]
+
+
+def _workspace_depth(maps: _DepthMaps, key: str, min_confidence: float | None) -> np.ndarray:
+    """A view's depth ``(H, W)`` float32 for COLMAP: 0 where unseen, below confidence or invalid."""
+    depth = read_pfm(maps.depth / f"{key}.pfm").astype(np.float32)
+    mask_path = _mask_path(maps.output, key)
+    if mask_path.is_file():
+        depth = np.where(load_image(mask_path)[..., 0] > 127, depth, 0.0)
+    conf_path = maps.confidence / f"{key}.pfm" if maps.confidence is not None else None
+    if min_confidence is not None and conf_path is not None and conf_path.is_file():
+        depth = np.where(read_pfm(conf_path) >= min_confidence, depth, 0.0)
+    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+
+
+def _workspace_normals(
+    maps: _DepthMaps, key: str, depth: np.ndarray, K: npt.ArrayLike
+) -> np.ndarray:
+    """A view's camera-frame normals ``(H, W, 3)``: the run's, else a plane fit to ``depth``."""
+    normal_path = _normal_path(maps.output, key)
+    if normal_path.is_file():
+        n_cam = read_pfm(normal_path).astype(np.float64)
+    else:
+        d64 = torch.from_numpy(depth.astype(np.float64))
+        K64 = torch.from_numpy(np.array(K, np.float64))
+        n_cam = plane_fit_normals(d64, K64, **WORKSPACE_NORMALS).numpy()
+    return np.where(depth[..., None] > 0, n_cam, 0.0)
+
+
+def _write_workspace_view(
+    scene: Scene, maps: _DepthMaps, v: int, key: str, ws: Path, min_confidence: float | None
+) -> np.ndarray:
+    """Write view ``v``'s depth map, normal map and image into ``ws``; returns the depth."""
+    import shutil
+
+    depth = _workspace_depth(maps, key, min_confidence)
+    name = scene.names[v]
+    write_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", depth)
+    normals = _workspace_normals(maps, key, depth, scene.K[v])
+    write_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", normals)
+    dest = ws / "images" / name
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(scene.image_paths[v], dest)
+    return depth
+
+
+def _write_workspace_model(
+    scene: Scene, views: list[int], depths: list[np.ndarray], ws: Path
+) -> None:
+    """The sparse text model of ``views`` and the stereo configuration files."""
+    from gdmvs.io import write_colmap_text
+
+    names = [scene.names[v] for v in views]
     # COLMAP picks each image's neighbours by the 3D points they share, so the sparse
     # model gets a few hundred points per view, back-projected from the depth.
+    points = [
+        _sample_points(d, np.asarray(scene.K[v]), np.asarray(scene.poses[v]))
+        for v, d in zip(views, depths, strict=True)
+    ]
     write_colmap_text(
         ws / "sparse",
         names,
-        scene.K[index],
-        scene.poses[index],
+        scene.K[views],
+        scene.poses[views],
         np.concatenate(points),
-        image_size=sizes,
+        image_size=[d.shape for d in depths],
         pixel_offset=0.0,  # COLMAP's dense code reads depth pixel (col, row) at (col, row)
     )
     for cfg in ("fusion.cfg", "patch-match.cfg"):
         lines = names if cfg == "fusion.cfg" else [x for n in names for x in (n, "__auto__, 20")]
         with atomic_write(ws / "stereo" / cfg) as tmp:
             tmp.write_text("\n".join(lines) + "\n")
-    return names
 
 
 # --------------------------------------------------------------------------- #
@@ -1088,16 +1111,41 @@ def write_colmap_workspace(
 # --------------------------------------------------------------------------- #
 
 
-def _depth_folder(folder: str | os.PathLike[str]) -> tuple[Path, Path | None]:
-    """``(depth folder, confidence folder or None)`` of an output or a depth folder."""
-    root = Path(folder)
-    if not root.is_dir():
-        raise FileNotFoundError(f"{os.fspath(root)}: no such depth folder")
-    if (root / DEPTH_DIR).is_dir():
-        conf = root / CONFIDENCE_DIR
-        return root / DEPTH_DIR, conf if conf.is_dir() else None
-    sibling = root.parent / CONFIDENCE_DIR
-    return root, sibling if root.name == DEPTH_DIR and sibling.is_dir() else None
+@dataclass(frozen=True)
+class _DepthMaps:
+    """Where a scene's depth maps lie: an output of :func:`estimate_scene_depths` or a folder.
+
+    Attributes:
+        depth: the folder of ``<key>.pfm`` depth maps.
+        confidence: the folder of confidence maps beside it, or ``None``.
+        output: the run's output folder (``mask/``, ``normal/`` inside), or ``depth``
+            itself for a bare folder of depth maps.
+    """
+
+    depth: Path
+    confidence: Path | None
+    output: Path
+
+    @classmethod
+    def of(cls, folder: str | os.PathLike[str]) -> _DepthMaps:
+        """An output folder (``depth/`` inside) or a depth folder (``confidence/`` beside)."""
+        root = Path(folder)
+        if not root.is_dir():
+            raise FileNotFoundError(f"{os.fspath(root)}: no such depth folder")
+        if (root / DEPTH_DIR).is_dir():
+            conf = root / CONFIDENCE_DIR
+            return cls(root / DEPTH_DIR, conf if conf.is_dir() else None, root)
+        sibling = root.parent / CONFIDENCE_DIR
+        inside_output = root.name == DEPTH_DIR
+        return cls(
+            root,
+            sibling if inside_output and sibling.is_dir() else None,
+            root.parent if inside_output else root,
+        )
+
+    def views(self, keys: list[str]) -> list[int]:
+        """The indices of ``keys`` (a scene's view keys) that have a depth map here."""
+        return [v for v, key in enumerate(keys) if (self.depth / f"{key}.pfm").is_file()]
 
 
 def _pfm_size(path: Path) -> tuple[int, int]:
@@ -1193,57 +1241,22 @@ def fuse_scene(
     """
     scene = load_scene(scene_dir, format=format, num_src=num_src)
     keys = _scene_keys(scene)
-    depth_root, conf_root = _depth_folder(depth_dir)
-    if min_confidence is not None and conf_root is None:
+    maps = _DepthMaps.of(depth_dir)
+    if min_confidence is not None and maps.confidence is None:
         raise SceneFormatError(
-            depth_root.parent if depth_root.name == DEPTH_DIR else depth_root,
-            f"min_confidence needs a {CONFIDENCE_DIR}/ folder beside {DEPTH_DIR}/",
+            maps.output, f"min_confidence needs a {CONFIDENCE_DIR}/ folder beside {DEPTH_DIR}/"
         )
-    have = [v for v in range(len(scene)) if (depth_root / f"{keys[v]}.pfm").is_file()]
+    have = maps.views(keys)
     if not have:
         raise SceneFormatError(
-            depth_root,
-            f"no depth map for any view of the scene (expected e.g. {keys[0]}.pfm)",
+            maps.depth, f"no depth map for any view of the scene (expected e.g. {keys[0]}.pfm)"
         )
     present = set(have)
-    Ks = np.array(scene.K)
-    sizes: dict[int, tuple[int, int]] = {}
-    for v in have:
-        size = _pfm_size(depth_root / f"{keys[v]}.pfm")
-        image_size = _image_size(scene.image_paths[v])
-        if size != image_size:
-            Ks[v] = scale_intrinsics(
-                torch.from_numpy(np.array(scene.K[v], np.float64)),
-                size[1] / image_size[1],
-                size[0] / image_size[0],
-            ).numpy()
-        sizes[v] = size
     sources = {v: [s for s in scene.sources[v] if s in present] for v in have}
-
-    def load(view: int) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-        path = depth_root / f"{keys[view]}.pfm"
-        depth = read_pfm(path)
-        if depth.ndim != 2:
-            raise SceneFormatError(path, "a 3-channel PFM; a depth map has one channel")
-        conf = None
-        if min_confidence is not None and conf_root is not None:
-            conf_path = conf_root / f"{keys[view]}.pfm"
-            if not conf_path.is_file():
-                raise SceneFormatError(conf_path, "missing: min_confidence needs it")
-            conf = read_pfm(conf_path)
-            if conf.shape != depth.shape:
-                raise SceneFormatError(
-                    conf_path, f"size {conf.shape} differs from its depth map's {depth.shape}"
-                )
-        image = load_image(scene.image_paths[view])
-        if image.shape[:2] != depth.shape:
-            image = resize_with_intrinsics(image, scene.K[view], depth.shape, "bilinear")[0]
-        return depth, conf, image
-
     chunks = iter_fused_clouds(
-        load,
+        lambda view: _fusion_view(scene, maps, keys[view], view, min_confidence),
         None,
-        Ks,
+        _fusion_intrinsics(scene, maps, keys, have),
         scene.poses,
         sources,
         min_consistent=min_consistent,
@@ -1259,6 +1272,47 @@ def fuse_scene(
             ply.write(chunk.xyz, chunk.rgb, chunk.normals)
             counts[ref] = len(chunk)
     return FusedFile(Path(out_ply), counts, normals)
+
+
+def _fusion_intrinsics(
+    scene: Scene, maps: _DepthMaps, keys: list[str], views: list[int]
+) -> np.ndarray:
+    """``(V, 3, 3)`` intrinsics of each view at its depth map's size (from the PFM header)."""
+    Ks = np.array(scene.K)
+    for v in views:
+        size = _pfm_size(maps.depth / f"{keys[v]}.pfm")
+        image_size = _image_size(scene.image_paths[v])
+        if size != image_size:
+            Ks[v] = scale_intrinsics(
+                torch.from_numpy(np.array(scene.K[v], np.float64)),
+                size[1] / image_size[1],
+                size[0] / image_size[0],
+            ).numpy()
+    return Ks
+
+
+def _fusion_view(
+    scene: Scene, maps: _DepthMaps, key: str, view: int, min_confidence: float | None
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """``(depth, confidence or None, image)`` of one view, the image at the depth's size."""
+    path = maps.depth / f"{key}.pfm"
+    depth = read_pfm(path)
+    if depth.ndim != 2:
+        raise SceneFormatError(path, "a 3-channel PFM; a depth map has one channel")
+    conf = None
+    if min_confidence is not None and maps.confidence is not None:
+        conf_path = maps.confidence / f"{key}.pfm"
+        if not conf_path.is_file():
+            raise SceneFormatError(conf_path, "missing: min_confidence needs it")
+        conf = read_pfm(conf_path)
+        if conf.shape != depth.shape:
+            raise SceneFormatError(
+                conf_path, f"size {conf.shape} differs from its depth map's {depth.shape}"
+            )
+    image = load_image(scene.image_paths[view])
+    if image.shape[:2] != depth.shape:
+        image = resize_with_intrinsics(image, scene.K[view], depth.shape, "bilinear")[0]
+    return depth, conf, image
 
 
 # --------------------------------------------------------------------------- #
@@ -1320,7 +1374,7 @@ def evaluate_depth_maps(
         >>> round(evaluate_depth_maps(root / "pred", root / "gt")["a"]["abs_rel"], 6)
         0.1
     """
-    pred_root, _ = _depth_folder(pred_dir)
+    pred_root = _DepthMaps.of(pred_dir).depth
     gt_root = Path(gt_dir)
     if not gt_root.is_dir():
         raise FileNotFoundError(f"{os.fspath(gt_root)}: no such ground-truth folder")
