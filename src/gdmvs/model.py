@@ -329,6 +329,25 @@ class _StageNet(nn.Module):
         self.update = UpdateBlock(stage, with_confidence=last)
 
 
+def _normalised_poses(poses: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Scale normalisation (docs/design.md): the network runs in units of the mean baseline.
+
+    Args:
+        poses: ``(B, V, 4, 4)`` world-to-camera, view 0 the reference.
+
+    Returns:
+        ``(scale, src_T_ref, ref_T_src)``: ``(B,)`` the scene scale
+        (:func:`gdmvs.geometry.scene_scale`, at least the smallest float32), and
+        ``(B, V-1, 4, 4)`` relative poses with translations divided by it.
+    """
+    poses = poses.float()
+    scale = G.scene_scale(poses).clamp_min(torch.finfo(torch.float32).tiny)
+    poses_n = poses.clone()
+    poses_n[..., :3, 3] = poses[..., :3, 3] / scale[:, None, None]
+    src_T_ref = G.relative_pose(poses_n[:, :1], poses_n[:, 1:])
+    return scale, src_T_ref, G.inverse_pose(src_T_ref)
+
+
 class GDPoseMVS(nn.Module):
     """GD-PoseMVS: depth-range-free multi-view stereo with pose embedding.
 
@@ -394,47 +413,14 @@ class GDPoseMVS(nn.Module):
         B, V, _, H, W = images.shape
         n_c, n_f = iters if iters is not None else (cfg.coarse.iters, cfg.fine.iters)
         all_iterations = self.training if return_all is None else return_all
-
-        # Scale normalisation (docs/design.md): the network runs in units of the mean baseline.
         with _fp32(images):
-            poses = poses.float()
-            scale = G.scene_scale(poses).clamp_min(torch.finfo(torch.float32).tiny)
-            poses_n = poses.clone()
-            poses_n[..., :3, 3] = poses[..., :3, 3] / scale[:, None, None]
-            src_T_ref = G.relative_pose(poses_n[:, :1], poses_n[:, 1:])
-            ref_T_src = G.inverse_pose(src_T_ref)
+            scale, src_T_ref, ref_T_src = _normalised_poses(poses)
             K = K.float()
-
-        # Features on a size padded to a multiple of 16; padding right/bottom keeps K.
-        Hp, Wp = -(-H // 16) * 16, -(-W // 16) * 16
-        x = images.reshape(B * V, 3, H, W)
-        if (Hp, Wp) != (H, W):
-            x = F.pad(x, (0, Wp - W, 0, Hp - H), mode="replicate")
-        # Inference encodes one image at a time (the norms are per image): the
-        # same features with a fifth of the peak memory for five views.
-        f16, f4 = _per_sample(self.fnet, x)
-        c16, c4 = _per_sample(self.cnet, x.reshape(B, V, 3, Hp, Wp)[:, 0])
-
+        f16, f4, c16, c4 = self._features(images)
+        Hp, Wp = -(-H // 16) * 16, -(-W // 16) * 16  # the padded size the features cover
         with _fp32(images):
             coarse_geo = self._geometry(K, src_T_ref, 16, Hp // 16, Wp // 16)
-            init = G.initial_depth(
-                coarse_geo.pix, coarse_geo.K_ref, coarse_geo.K_src, src_T_ref, *coarse_geo.size
-            )
-            depth0 = init.depth  # (B, N)
-            search = None
-            if self.search_log_temp is not None:
-                f = f16.float().reshape(B, V, *f16.shape[1:])
-                depth0, logits, d_samples = search_initial_depth(
-                    f[:, 0],
-                    f[:, 1:],
-                    init,
-                    coarse_geo.K_src,
-                    cfg.init_samples,
-                    self.search_log_temp.exp(),
-                )
-                s = scale[:, None, None, None]
-                search = InitSearch(logits, d_samples * s, init.valid, coarse_geo.size)
-
+            depth0, search = self._initial_depth(coarse_geo, src_T_ref, f16, scale, V)
         coarse_up, _, _, _ = self._stage(
             self.coarse, coarse_geo, f16, c16, depth0, ref_T_src, n_c, all_iterations
         )
@@ -444,10 +430,7 @@ class GDPoseMVS(nn.Module):
         fine_up, fine_hidden, mask, seen = self._stage(
             self.fine, fine_geo, f4, c4, depth_c, ref_T_src, n_f, all_iterations
         )
-        seen_full = stride_nearest(seen.reshape(B, *fine_geo.size), 4, (H, W))
-        conf = self.fine.update.confidence(fine_hidden)
-        conf = convex_upsample(conf, mask, 4) if mask is not None else stride_upsample(conf, 4)
-        conf_logits = conf[:, 0, :H, :W].float()
+        conf_logits = self._confidence_logits(fine_hidden, mask)[:, :H, :W]
         s = scale[:, None, None]
         fine = [d[:, :H, :W] * s for d in fine_up]
         h4, w4, h16, w16 = -(-H // 4), -(-W // 4), -(-H // 16), -(-W // 16)
@@ -460,8 +443,56 @@ class GDPoseMVS(nn.Module):
             init_depth=(depth0.reshape(B, *coarse_geo.size) * s)[:, :h16, :w16],
             scale=scale,
             search=search,
-            seen=seen_full,
+            seen=stride_nearest(seen.reshape(B, *fine_geo.size), 4, (H, W)),
         )
+
+    def _features(self, images: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Matching features of every view and context features of the reference.
+
+        Args:
+            images: ``(B, V, 3, H, W)``.
+
+        Returns:
+            ``(f16, f4, c16, c4)``: ``(B V, C, Hp/16, Wp/16)``, ``(B V, C, Hp/4, Wp/4)``
+            and the reference's ``(B, C, ., .)`` at both strides, where ``(Hp, Wp)``
+            is ``(H, W)`` padded (replicated right and bottom, which keeps ``K``) to
+            a multiple of 16.
+        """
+        B, V, _, H, W = images.shape
+        Hp, Wp = -(-H // 16) * 16, -(-W // 16) * 16
+        x = images.reshape(B * V, 3, H, W)
+        if (Hp, Wp) != (H, W):
+            x = F.pad(x, (0, Wp - W, 0, Hp - H), mode="replicate")
+        # Inference encodes one image at a time (the norms are per image): the
+        # same features with a fifth of the peak memory for five views.
+        f16, f4 = _per_sample(self.fnet, x)
+        c16, c4 = _per_sample(self.cnet, x.reshape(B, V, 3, Hp, Wp)[:, 0])
+        return f16, f4, c16, c4
+
+    def _initial_depth(
+        self, geo: _Stage, src_T_ref: Tensor, f16: Tensor, scale: Tensor, V: int
+    ) -> tuple[Tensor, InitSearch | None]:
+        """The coarse stage's starting depth ``(B, N)`` (scale-normalised), and the search's.
+
+        The midpoint of the visible epipolar segments (``G.initial_depth``), or,
+        with ``init="search"``, the global search along them
+        (:func:`search_initial_depth`; its samples returned in metric depth for the loss).
+        """
+        init = G.initial_depth(geo.pix, geo.K_ref, geo.K_src, src_T_ref, *geo.size)
+        if self.search_log_temp is None:
+            return init.depth, None
+        f = f16.float().reshape(-1, V, *f16.shape[1:])
+        depth0, logits, d_samples = search_initial_depth(
+            f[:, 0], f[:, 1:], init, geo.K_src, self.config.init_samples, self.search_log_temp.exp()
+        )
+        s = scale[:, None, None, None]
+        return depth0, InitSearch(logits, d_samples * s, init.valid, geo.size)
+
+    def _confidence_logits(self, fine_hidden: Tensor, mask: Tensor | None) -> Tensor:
+        """The confidence head on the last fine hidden state, upsampled: ``(B, 4h, 4w)`` float32."""
+        conf = self.fine.update.confidence(fine_hidden)
+        conf = convex_upsample(conf, mask, 4) if mask is not None else stride_upsample(conf, 4)
+        return conf[:, 0].float()
 
     def _geometry(self, K: Tensor, src_T_ref: Tensor, stride: int, h: int, w: int) -> _Stage:
         cfg = self.config
