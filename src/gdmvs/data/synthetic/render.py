@@ -198,66 +198,128 @@ def render_scene(
         True
     """
     _check_args(height, width, num_views, rig)
-    scale_draw = _Draw(_generator(seed, 0))
-    drawn_scale = math.exp(scale_draw.u(math.log(SCALE_RANGE[0]), math.log(SCALE_RANGE[1])))
-    if scale is None:
-        scale = drawn_scale
-    elif not (math.isfinite(scale) and scale > 0):
-        raise InputError("scale", "a finite positive float", repr(scale))
+    scale = _scene_scale(seed, scale)
     if rig == "random":
         rig = "ring" if _Draw(_generator(seed, 4)).p(0.5) else "forward"
-
     # Draw a fixed number of cameras, so that fewer views give a prefix of the same scene.
     cams = _cameras(seed, rig, height, width, max(num_views, _MIN_CAMERAS))
     scene = _build_scene(seed, cams)
     if one_camera:
         cams = _Cameras(cams.K[:1].expand_as(cams.K).clone(), cams.R, cams.centres)
-    cams_v = _Cameras(*(x[:num_views] for x in (cams.K, cams.R, cams.centres)))
-    k64, rot64, centre64 = cams_v.K, cams_v.R, cams_v.centres
+    views = _Cameras(*(x[:num_views] for x in (cams.K, cams.R, cams.centres)))
+    origins, dirs = _view_rays(views, height, width)
+    t, idx = _cast(scene, origins, dirs.reshape(num_views, height, width, 3), views)
+    t = t.reshape(num_views, -1)
+    look = _Draw(_generator(seed, 5))  # the lattice of the noise, then the exposure
+    albedo, normals, idx = _albedo(seed, scene, views, origins, dirs, t, idx, look, photo_textures)
+    colour = _shade(scene, albedo, normals, idx)
+    images = _expose(look, colour, num_views, max(num_views, _MIN_CAMERAS))
+    return SyntheticScene(
+        images=images.reshape(num_views, height, width, 3).permute(0, 3, 1, 2).contiguous(),
+        depths=(t * scale).reshape(num_views, height, width).contiguous(),
+        K=views.K.float(),
+        poses=_poses(views, scale).float(),
+        scale=float(scale),
+        rig=rig,
+    )
 
-    # Rays with unit camera z, so that the hit parameter is the z-depth.
+
+def _scene_scale(seed: int, scale: float | None) -> float:
+    """``scale``, checked, or drawn log-uniformly from ``SCALE_RANGE`` (stream 0 of the seed)."""
+    scale_draw = _Draw(_generator(seed, 0))
+    drawn_scale = math.exp(scale_draw.u(math.log(SCALE_RANGE[0]), math.log(SCALE_RANGE[1])))
+    if scale is None:
+        return drawn_scale
+    if not (math.isfinite(scale) and scale > 0):
+        raise InputError("scale", "a finite positive float", repr(scale))
+    return scale
+
+
+def _view_rays(views: _Cameras, height: int, width: int) -> tuple[Tensor, Tensor]:
+    """``(origins (V, 3), directions (V, H W, 3))`` float32, world frame, unit camera z.
+
+    With unit camera z, a ray's hit parameter is the z-depth.
+    """
     v_px, u_px = torch.meshgrid(
         torch.arange(height, dtype=torch.float64),
         torch.arange(width, dtype=torch.float64),
         indexing="ij",
     )
     pix = torch.stack([u_px, v_px, torch.ones_like(u_px)], dim=-1).reshape(1, -1, 3)
-    rays_cam = pix @ torch.linalg.inv(k64).transpose(1, 2)  # (V, S, 3)
-    dirs = (rays_cam @ rot64).float()  # R^T applied to row vectors
-    origins = centre64.float()
+    rays_cam = pix @ torch.linalg.inv(views.K).transpose(1, 2)  # (V, S, 3)
+    return views.centres.float(), (rays_cam @ views.R).float()  # R^T applied to row vectors
 
-    t, idx = _cast(scene, origins, dirs.reshape(num_views, height, width, 3), cams_v)
-    t, idx = t.reshape(num_views, -1), idx.reshape(num_views, -1)
+
+def _noise_lattice(look: _Draw) -> Tensor:
+    """The value-noise lattice, periodic: ``(P + 1, P + 1, P + 1)``, P = ``_NOISE_PERIOD``."""
+    lattice = look.ut(0.0, 1.0, _NOISE_PERIOD, _NOISE_PERIOD, _NOISE_PERIOD).float()
+    lattice = torch.cat([lattice, lattice[:1]], 0)
+    lattice = torch.cat([lattice, lattice[:, :1]], 1)
+    return torch.cat([lattice, lattice[:, :, :1]], 2)
+
+
+def _albedo(
+    seed: int,
+    scene: _Scene,
+    views: _Cameras,
+    origins: Tensor,
+    dirs: Tensor,
+    t: Tensor,
+    idx: Tensor,
+    look: _Draw,
+    photo_textures: bool,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Each ray's surface colour before shading, and its normal (facing the camera).
+
+    Args:
+        seed: the scene's seed (its photo textures' stream).
+        scene: the scene the rays hit.
+        views: the cameras, unit scale.
+        origins: ``(V, 3)`` ray origins; ``dirs``: ``(V, S, 3)`` directions (unit camera z).
+        dirs: see ``origins``.
+        t: ``(V, S)`` hit depths.
+        idx: the primitive each ray hits, ``V S`` items.
+        look: the scene's stream of looks (the noise lattice is drawn from it here).
+        photo_textures: texture about half of the primitives with photographs.
+
+    Returns:
+        ``(albedo (V S, 3), normals (V S, 3), primitive (V S,))``.
+    """
+    num_views = t.shape[0]
     num_rays = t.numel()
     hit = (origins[:, None] + t[..., None] * dirs).reshape(num_rays, 3)
     flat_idx = idx.reshape(num_rays)
     flat_dirs = dirs.reshape(num_rays, 3)
-
     normals = _normals(scene, hit, flat_idx)
     normals = torch.where(((normals * flat_dirs).sum(-1, keepdim=True) > 0), -normals, normals)
     local = torch.einsum("nk,nkj->nj", hit - scene.tex_c[flat_idx], scene.tex_rot[flat_idx])
-
-    look = _Draw(_generator(seed, 5))
-    lattice = look.ut(0.0, 1.0, _NOISE_PERIOD, _NOISE_PERIOD, _NOISE_PERIOD).float()
-    lattice = torch.cat([lattice, lattice[:1]], 0)
-    lattice = torch.cat([lattice, lattice[:, :1]], 1)
-    lattice = torch.cat([lattice, lattice[:, :, :1]], 2)
+    lattice = _noise_lattice(look)
     # One pixel spans depth / f along the image plane, more on surfaces seen at a slant.
     slant = ((normals * flat_dirs).sum(-1).abs() / flat_dirs.norm(dim=-1)).clamp(min=0.2)
-    footprint = (t / k64[:num_views, 0, 0, None].float()).reshape(num_rays) * (
+    footprint = (t / views.K[:num_views, 0, 0, None].float()).reshape(num_rays) * (
         flat_dirs.norm(dim=-1) / slant
     )
     w = _pattern(scene, local, flat_idx, footprint, lattice)[:, None]
     albedo = scene.col0[flat_idx] + (scene.col1[flat_idx] - scene.col0[flat_idx]) * w
     if photo_textures:
         albedo = _photo_albedo(seed, scene, albedo, local, normals, footprint, flat_idx)
+    return albedo, normals, flat_idx
+
+
+def _shade(scene: _Scene, albedo: Tensor, normals: Tensor, idx: Tensor) -> Tensor:
+    """Lambert shading with ambient light (the background unlit, at its gain): ``(N, 3)``."""
     lambert = (normals @ scene.light_dir).clamp(min=0.0)
     shade = scene.ambient + (1.0 - scene.ambient) * lambert
-    shade = torch.where(scene.ptype[flat_idx] == _BACKGROUND, scene.bg_gain, shade)
-    colour = albedo * shade[:, None] * scene.light_col
+    shade = torch.where(scene.ptype[idx] == _BACKGROUND, scene.bg_gain, shade)
+    return albedo * shade[:, None] * scene.light_col
 
-    # Per-view exposure (gain, slight white balance, offset) and optional faint noise.
-    n_cam = max(num_views, _MIN_CAMERAS)
+
+def _expose(look: _Draw, colour: Tensor, num_views: int, n_cam: int) -> Tensor:
+    """Per-view exposure (gain, slight white balance, offset), faint noise, clipping.
+
+    ``n_cam`` exposures are drawn whatever ``num_views`` is (fewer views, a prefix).
+    Returns ``(V, H W, 3)`` in [0, 1].
+    """
     gain = torch.exp(look.ut(-0.1, 0.1, n_cam, 1, 1)) * (1 + look.ut(-0.02, 0.02, n_cam, 1, 3))
     bias = look.ut(-0.02, 0.02, n_cam, 1, 1)
     img = colour.reshape(num_views, -1, 3) * gain[:num_views].float() + bias[:num_views].float()
@@ -265,19 +327,15 @@ def render_scene(
     if noise_std > 0:
         noise = [torch.randn(img.shape[1:], generator=look.g) for _ in range(num_views)]
         img = img + noise_std * torch.stack(noise)
-    images = img.clamp(0.0, 1.0).reshape(num_views, height, width, 3).permute(0, 3, 1, 2)
+    return img.clamp(0.0, 1.0)
 
-    poses = torch.eye(4, dtype=torch.float64).repeat(num_views, 1, 1)
-    poses[:, :3, :3] = rot64
-    poses[:, :3, 3] = -(rot64 @ centre64[..., None])[..., 0] * scale
-    return SyntheticScene(
-        images=images.contiguous(),
-        depths=(t * scale).reshape(num_views, height, width).contiguous(),
-        K=k64.float(),
-        poses=poses.float(),
-        scale=float(scale),
-        rig=rig,
-    )
+
+def _poses(views: _Cameras, scale: float) -> Tensor:
+    """``(V, 4, 4)`` float64 world-to-camera poses of unit-scale cameras, scaled by ``scale``."""
+    poses = torch.eye(4, dtype=torch.float64).repeat(len(views.R), 1, 1)
+    poses[:, :3, :3] = views.R
+    poses[:, :3, 3] = -(views.R @ views.centres[..., None])[..., 0] * scale
+    return poses
 
 
 def _photo_albedo(

@@ -117,94 +117,112 @@ def _anchor_xy(d: _Draw, cams: _Cameras, bg_radius: float) -> tuple[float, float
     return float(p[0]), float(p[1])
 
 
-def _build_scene(seed: int, cams: _Cameras) -> _Scene:
-    """Objects, ground, background, materials and light; objects keep clear of all cameras."""
-    d = _Draw(_generator(seed, 1))
-    bg_radius = d.u(7.0, 12.0)
-    sph: list[tuple[Tensor, float]] = []
-    box: list[tuple[Tensor, Tensor, Tensor]] = []
-    cyl: list[tuple[Tensor, Tensor, float, float]] = []
-    disc: list[tuple[Tensor, Tensor, float]] = []
-    n_obj = d.i(6, 14)
-    # 0 sphere, 1 box, 2 thin slab, 3 thin pole, 4 thick cylinder, 5 disc
-    kinds = [d.choice((0.2, 0.2, 0.15, 0.2, 0.1, 0.15)) for _ in range(n_obj)]
-    if not any(k in (2, 3) for k in kinds):  # always some thin parts with sharp depth edges
-        kinds[0] = 3 if d.p(0.6) else 2
-    for k in kinds:
-        for _attempt in range(6):
-            x, y = _anchor_xy(d, cams, bg_radius)
-            rot = torch.eye(3, dtype=torch.float64)
-            if k == 0:
-                r = d.u(0.1, 0.45)
-                z = r + (d.u(0.0, 0.6) if d.p(0.35) else 0.0)
-                bound = r
-            elif k == 1:
-                h = d.ut(0.08, 0.4, 3)
-                mode = d.choice((0.3, 0.4, 0.3))  # axis-aligned, yawed, fully rotated
-                rot = [rot, _yaw(d), d.rotation()][mode]
-                z = float(h[2]) if mode < 2 else d.u(0.2, 0.7)
-                bound = float(h.norm())
-            elif k == 2:
-                h = d.ut(0.15, 0.5, 3)
-                h[0] = d.u(0.004, 0.02)
-                if d.p(0.6):  # upright board
-                    rot = _yaw(d) @ _axis_rotation(1, math.radians(d.u(-15.0, 15.0)))
-                    z = float(h[2]) * d.u(0.7, 1.3)
-                else:  # table-top like, floating
-                    rot = _yaw(d) @ _axis_rotation(1, math.pi / 2 + math.radians(d.u(-20.0, 20.0)))
-                    z = d.u(0.2, 0.8)
-                bound = float(h.norm())
-            elif k in (3, 4):
-                if k == 3:
-                    r, hl = d.u(0.008, 0.04), d.u(0.3, 0.65)
-                    tilt = math.radians(d.u(0.0, 30.0)) if d.p(0.4) else 0.0
-                else:
-                    r, hl = d.u(0.1, 0.35), d.u(0.1, 0.5)
-                    tilt = math.radians(d.u(0.0, 90.0)) if d.p(0.3) else 0.0
-                rot = _yaw(d) @ _axis_rotation(0, tilt)
-                z = hl * math.cos(tilt) + r * math.sin(tilt)
-                bound = math.hypot(r, hl)
-            else:
-                r = d.u(0.15, 0.5)
-                n = d.unit()
-                z, bound = d.u(0.1, 0.9), r
-            c = torch.tensor([x, y, z], dtype=torch.float64)
-            # Keep every camera outside the object and the object from filling a view.
-            if float((cams.centres - c).norm(dim=-1).min()) < 2 * bound + 0.2:
-                continue
-            if k == 0:
-                sph.append((c, r))
-            elif k in (1, 2):
-                box.append((c, rot, h))
-            elif k in (3, 4):
-                cyl.append((c, rot, r, hl))
-            else:
-                disc.append((c, n, r))
-            break
+# Object kinds, drawn with these weights: sphere, box, thin slab, thin pole, thick
+# cylinder, disc. Slabs and poles give the sharp depth edges every scene has.
+_SPHERE_KIND, _BOX_KIND, _SLAB_KIND, _POLE_KIND, _CYLINDER_KIND, _DISC_KIND = range(6)
+_KIND_WEIGHTS = (0.2, 0.2, 0.15, 0.2, 0.1, 0.15)
 
-    eye = torch.eye(3, dtype=torch.float64)
-    frames: list[tuple[Tensor, Tensor]] = []
-    frames += [(c, d.rotation()) for c, _ in sph]
-    frames += [(c, rot) for c, rot, _ in box]
-    frames += [(c, rot) for c, rot, _, _ in cyl]
-    frames += [(c, d.rotation()) for c, _, _ in disc]
-    zero = torch.zeros(3, dtype=torch.float64)
-    frames += [(zero, _yaw(d)), (zero, eye)]
-    ptype = [_SPHERE] * len(sph) + [_BOX] * len(box) + [_CYLINDER] * len(cyl)
-    ptype += [_DISC] * len(disc) + [_GROUND, _BACKGROUND]
 
-    mats = [_material(d, _OBJ_TEX, _OBJ_FREQ) for _ in range(len(ptype) - 2)]
-    mats.append(
-        _material(
-            d,
-            (0.25, 0.45, 0.15, 0.15),
-            {_NOISE: (1.0, 6.0), _STRIPES: (1.0, 5.0), _CHECKER: (1.0, 4.0)},
-        )
-    )
+@dataclass
+class _Object:
+    """One placed object: its kind, centre and frame (float64), and its size parameters.
+
+    ``size``: sphere ``(r,)``; box or slab ``(half sizes (3,),)``; pole or cylinder
+    ``(r, half length)``; disc ``(normal (3,), r)``.
+    """
+
+    kind: int
+    centre: Tensor
+    rot: Tensor
+    size: tuple[Any, ...]
+
+
+_Shape = tuple[float, float, Tensor, tuple[Any, ...]]  # height z, bounding radius, frame, size
+
+
+def _sphere_shape(d: _Draw) -> _Shape:
+    r = d.u(0.1, 0.45)
+    z = r + (d.u(0.0, 0.6) if d.p(0.35) else 0.0)  # on the ground or floating
+    return z, r, torch.eye(3, dtype=torch.float64), (r,)
+
+
+def _box_shape(d: _Draw) -> _Shape:
+    h = d.ut(0.08, 0.4, 3)
+    mode = d.choice((0.3, 0.4, 0.3))  # axis-aligned, yawed, fully rotated
+    rot = [torch.eye(3, dtype=torch.float64), _yaw(d), d.rotation()][mode]  # draws both
+    z = float(h[2]) if mode < 2 else d.u(0.2, 0.7)
+    return z, float(h.norm()), rot, (h,)
+
+
+def _slab_shape(d: _Draw) -> _Shape:
+    h = d.ut(0.15, 0.5, 3)
+    h[0] = d.u(0.004, 0.02)
+    if d.p(0.6):  # upright board
+        rot = _yaw(d) @ _axis_rotation(1, math.radians(d.u(-15.0, 15.0)))
+        z = float(h[2]) * d.u(0.7, 1.3)
+    else:  # table-top like, floating
+        rot = _yaw(d) @ _axis_rotation(1, math.pi / 2 + math.radians(d.u(-20.0, 20.0)))
+        z = d.u(0.2, 0.8)
+    return z, float(h.norm()), rot, (h,)
+
+
+def _tilted_cylinder(d: _Draw, r: float, hl: float, tilt: float) -> _Shape:
+    rot = _yaw(d) @ _axis_rotation(0, tilt)
+    return hl * math.cos(tilt) + r * math.sin(tilt), math.hypot(r, hl), rot, (r, hl)
+
+
+def _pole_shape(d: _Draw) -> _Shape:
+    r, hl = d.u(0.008, 0.04), d.u(0.3, 0.65)
+    return _tilted_cylinder(d, r, hl, math.radians(d.u(0.0, 30.0)) if d.p(0.4) else 0.0)
+
+
+def _cylinder_shape(d: _Draw) -> _Shape:
+    r, hl = d.u(0.1, 0.35), d.u(0.1, 0.5)
+    return _tilted_cylinder(d, r, hl, math.radians(d.u(0.0, 90.0)) if d.p(0.3) else 0.0)
+
+
+def _disc_shape(d: _Draw) -> _Shape:
+    r = d.u(0.15, 0.5)
+    n = d.unit()
+    return d.u(0.1, 0.9), r, torch.eye(3, dtype=torch.float64), (n, r)
+
+
+_SHAPES = (_sphere_shape, _box_shape, _slab_shape, _pole_shape, _cylinder_shape, _disc_shape)
+
+
+def _object_kinds(d: _Draw) -> list[int]:
+    """6 to 13 object kinds, at least one slab or pole among them."""
+    kinds = [d.choice(_KIND_WEIGHTS) for _ in range(d.i(6, 14))]
+    if not any(k in (_SLAB_KIND, _POLE_KIND) for k in kinds):
+        kinds[0] = _POLE_KIND if d.p(0.6) else _SLAB_KIND
+    return kinds
+
+
+def _place(d: _Draw, kind: int, cams: _Cameras, bg_radius: float) -> _Object | None:
+    """An object of ``kind`` placed clear of every camera, in at most 6 tries (else ``None``)."""
+    for _attempt in range(6):
+        x, y = _anchor_xy(d, cams, bg_radius)
+        z, bound, rot, size = _SHAPES[kind](d)
+        c = torch.tensor([x, y, z], dtype=torch.float64)
+        # Keep every camera outside the object and the object from filling a view.
+        if float((cams.centres - c).norm(dim=-1).min()) >= 2 * bound + 0.2:
+            return _Object(kind, c, rot, size)
+    return None
+
+
+def _materials(d: _Draw, n_objects: int) -> list[dict[str, Any]]:
+    """Materials of the objects, the ground and the background, in that order."""
+    mats = [_material(d, _OBJ_TEX, _OBJ_FREQ) for _ in range(n_objects)]
+    ground_freq = {_NOISE: (1.0, 6.0), _STRIPES: (1.0, 5.0), _CHECKER: (1.0, 4.0)}
+    mats.append(_material(d, (0.25, 0.45, 0.15, 0.15), ground_freq))
     mats.append(_material(d, (0.35, 0.65, 0.0, 0.0), {_NOISE: (0.3, 1.5)}))
+    return mats
 
+
+def _light(d: _Draw) -> Tensor:
+    """A unit direction ``(3,)`` towards the light, 25-80 degrees above the horizon."""
     light_el, light_az = math.radians(d.u(25.0, 80.0)), d.u(0.0, 2 * math.pi)
-    light = torch.tensor(
+    return torch.tensor(
         [
             math.cos(light_el) * math.cos(light_az),
             math.cos(light_el) * math.sin(light_az),
@@ -213,33 +231,57 @@ def _build_scene(seed: int, cams: _Cameras) -> _Scene:
         dtype=torch.float64,
     )
 
-    def stack(xs: list[Tensor], *shape: int) -> Tensor:
-        return torch.stack(xs).float() if xs else torch.zeros(0, *shape)
 
-    def scalars(xs: list[float]) -> Tensor:
-        return torch.tensor(xs, dtype=torch.float32)
+def _stack(xs: Sequence[Tensor], *shape: int) -> Tensor:
+    return torch.stack(list(xs)).float() if xs else torch.zeros(0, *shape)
+
+
+def _scalars(xs: Sequence[float]) -> Tensor:
+    return torch.tensor(list(xs), dtype=torch.float32)
+
+
+def _build_scene(seed: int, cams: _Cameras) -> _Scene:
+    """Objects, ground, background, materials and light; objects keep clear of all cameras."""
+    d = _Draw(_generator(seed, 1))
+    bg_radius = d.u(7.0, 12.0)
+    placed = [_place(d, k, cams, bg_radius) for k in _object_kinds(d)]
+    objects = [o for o in placed if o is not None]
+    sph = [o for o in objects if o.kind == _SPHERE_KIND]
+    box = [o for o in objects if o.kind in (_BOX_KIND, _SLAB_KIND)]
+    cyl = [o for o in objects if o.kind in (_POLE_KIND, _CYLINDER_KIND)]
+    disc = [o for o in objects if o.kind == _DISC_KIND]
+    # Texture frames: spheres and discs get a random one, the rest their own.
+    zero, eye = torch.zeros(3, dtype=torch.float64), torch.eye(3, dtype=torch.float64)
+    frames = [(o.centre, d.rotation()) for o in sph]
+    frames += [(o.centre, o.rot) for o in box + cyl]
+    frames += [(o.centre, d.rotation()) for o in disc]
+    frames += [(zero, _yaw(d)), (zero, eye)]
+    ptype = [_SPHERE] * len(sph) + [_BOX] * len(box) + [_CYLINDER] * len(cyl)
+    ptype += [_DISC] * len(disc) + [_GROUND, _BACKGROUND]
+    mats = _materials(d, len(ptype) - 2)
+    light = _light(d)
 
     def mat(key: str) -> Tensor:
         vals = [m[key] for m in mats]
-        return torch.stack(vals).float() if isinstance(vals[0], Tensor) else scalars(vals)
+        return torch.stack(vals).float() if isinstance(vals[0], Tensor) else _scalars(vals)
 
     return _Scene(
-        sph_c=stack([c for c, _ in sph], 3),
-        sph_r=scalars([r for _, r in sph]),
-        box_c=stack([c for c, _, _ in box], 3),
-        box_rot=stack([rot for _, rot, _ in box], 3, 3),
-        box_h=stack([h for _, _, h in box], 3),
-        cyl_c=stack([c for c, _, _, _ in cyl], 3),
-        cyl_rot=stack([rot for _, rot, _, _ in cyl], 3, 3),
-        cyl_r=scalars([r for _, _, r, _ in cyl]),
-        cyl_h=scalars([h for _, _, _, h in cyl]),
-        disc_c=stack([c for c, _, _ in disc], 3),
-        disc_n=stack([n for _, n, _ in disc], 3),
-        disc_r=scalars([r for _, _, r in disc]),
+        sph_c=_stack([o.centre for o in sph], 3),
+        sph_r=_scalars([o.size[0] for o in sph]),
+        box_c=_stack([o.centre for o in box], 3),
+        box_rot=_stack([o.rot for o in box], 3, 3),
+        box_h=_stack([o.size[0] for o in box], 3),
+        cyl_c=_stack([o.centre for o in cyl], 3),
+        cyl_rot=_stack([o.rot for o in cyl], 3, 3),
+        cyl_r=_scalars([o.size[0] for o in cyl]),
+        cyl_h=_scalars([o.size[1] for o in cyl]),
+        disc_c=_stack([o.centre for o in disc], 3),
+        disc_n=_stack([o.size[0] for o in disc], 3),
+        disc_r=_scalars([o.size[1] for o in disc]),
         bg_radius=bg_radius,
         ptype=torch.tensor(ptype, dtype=torch.int64),
-        tex_c=stack([c for c, _ in frames], 3),
-        tex_rot=stack([rot for _, rot in frames], 3, 3),
+        tex_c=_stack([c for c, _ in frames], 3),
+        tex_rot=_stack([rot for _, rot in frames], 3, 3),
         kind=torch.tensor([m["kind"] for m in mats], dtype=torch.int64),
         col0=mat("col0"),
         col1=mat("col1"),
