@@ -21,25 +21,40 @@ from gdmvs.data.synthetic import heldout_scenes
 ROOT = Path(__file__).resolve().parents[1]
 
 # What the bundled weights reach (docs/weights.md, docs/design.md), and the guards a little under.
-HELDOUT_SCENE0_ABS_REL = 0.15  # held-out scene 0, 256x320, 5 views, network: 0.136
-HELDOUT_SCENE0_REFINED_DELTA = 0.66  # the same, refined: delta < 1.05 0.694 (network 0.526)
+# The first 5 held-out scenes (256x320, 5 views), over all their reference pixels
+# (benchmarks/eval_heldout.py --scenes 5): network AbsRel 0.0789, delta < 1.05 0.607;
+# refined 0.0738, 0.7305.
+HELDOUT_SCENES = 5
+HELDOUT_NETWORK = {"abs_rel": 0.085, "delta_1.05": 0.58}
+HELDOUT_REFINED = {"abs_rel": 0.08, "delta_1.05": 0.70}
 REAL_ABS_REL = 0.075  # Middlebury Motorcycle at 640 px wide, network: 0.0656
 # refined: AbsRel 0.040, bad-2 16.6%, delta < 1.01 0.724
 REAL_REFINED = {"abs_rel": 0.045, "bad2_pct": 18.0, "delta_1.01": 0.70}
 
 
+def _pooled(ratios: list[torch.Tensor]) -> dict[str, float]:
+    """AbsRel and delta < 1.05 over every pixel of every scene, as eval_heldout.py pools them."""
+    r = torch.cat([x.flatten() for x in ratios])
+    return {
+        "abs_rel": float((r - 1).abs().mean()),
+        "delta_1.05": float((torch.maximum(r, 1 / r) < 1.05).float().mean()),
+    }
+
+
 @pytest.mark.slow
-def test_bundled_weights_on_a_held_out_scene():
-    (s,) = heldout_scenes(1, 256, 320, 5)
+def test_bundled_weights_on_the_first_held_out_scenes():
     predict = DepthPredictor()
-    res = predict(s.images[0], s.images[1:], s.K, s.poses, refine=None)
-    ratio = res.depth / s.depths[0]
-    abs_rel = float((ratio - 1).abs().mean())
-    assert abs_rel < HELDOUT_SCENE0_ABS_REL, abs_rel
-    refined = predict(s.images[0], s.images[1:], s.K, s.poses)
-    ratio = refined.depth / s.depths[0]
-    delta = float((torch.maximum(ratio, 1 / ratio) < 1.05).float().mean())
-    assert delta > HELDOUT_SCENE0_REFINED_DELTA, delta
+    network, refined = [], []
+    for s in heldout_scenes(HELDOUT_SCENES, 256, 320, 5):
+        res = predict(s.images[0], s.images[1:], s.K, s.poses, refine=None)
+        network.append(res.depth / s.depths[0])
+        res = predict(s.images[0], s.images[1:], s.K, s.poses)
+        refined.append(res.depth / s.depths[0])
+    net, ref = _pooled(network), _pooled(refined)
+    assert net["abs_rel"] < HELDOUT_NETWORK["abs_rel"], net
+    assert net["delta_1.05"] > HELDOUT_NETWORK["delta_1.05"], net
+    assert ref["abs_rel"] < HELDOUT_REFINED["abs_rel"], ref
+    assert ref["delta_1.05"] > HELDOUT_REFINED["delta_1.05"], ref
 
 
 @pytest.mark.slow
