@@ -156,3 +156,60 @@ def test_weak_source_benchmark_shows_a_source_beside_the_reference_hurting():
     # A source a thousandth of the baseline away ruins the depth; at a tenth it does not.
     assert rows["0.001"]["network"] > 2 * rows["0.001"]["without"]
     assert rows["0.1"]["network"] < 1.1 * rows["0.1"]["without"]
+
+
+def test_train_lineage_rebuilds_every_recorded_stage(tmp_path):
+    """Each stage's command builds the TrainConfig the bundled weights record for it."""
+    import dataclasses
+
+    from gdmvs.cli import _train_config, build_parser
+    from gdmvs.train import TrainConfig
+    from gdmvs.weights import bundled_weights_path, read_metadata
+
+    out = _run("train_lineage.py")
+    stages = out["stages"]
+    assert list(stages) == ["small", "real1", "real2", "real3", "real4", "real5"]
+    assert stages["small"]["max_steps"] == 1600 and stages["real5"]["max_steps"] == 1250
+    assert stages["real4"]["max_steps"] is None
+    # Each stage starts from the previous one, or from a file that git history holds.
+    assert stages["real1"]["init"] == "runs/init-bundled.safetensors"
+    assert stages["real3"]["init"] == "runs/real2/final.safetensors"
+    assert stages["real5"]["init"] == "runs/init-ship3.safetensors"
+    defaults = dataclasses.asdict(TrainConfig())
+    recorded = read_metadata(bundled_weights_path())["provenance"]["stages"]
+    checked = 0
+    for rec in recorded:
+        if "train_config" not in rec:
+            continue
+        args = stages[Path(rec["stage"]).name]["command"]
+        cfg = dataclasses.asdict(
+            _train_config(build_parser().parse_args(args[args.index("gdmvs") + 1 :]))
+        )
+        cfg = json.loads(json.dumps(cfg))  # tuples as the record's lists
+        want = rec["train_config"]
+        for key, value in cfg.items():
+            if key == "init_weights":
+                continue
+            # A setting added after the stage ran must default to what the code then did.
+            expected = want.get(key, json.loads(json.dumps(defaults[key])))
+            assert value == expected, (rec["stage"], key)
+        checked += 1
+    assert checked == 5
+    # Printing a stage writes its starting weights from git and adds --max-steps.
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "train_lineage.py"), "real5"],
+        capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path,
+    )  # fmt: skip
+    if (ROOT / ".git").exists():
+        assert run.returncode == 0, run.stderr[-3000:]
+        cmd = json.loads(run.stdout)["command"]
+        assert cmd[-2:] == ["--max-steps", "1250"] and "--resume" not in cmd
+        from gdmvs.weights import load_model
+
+        assert load_model(tmp_path / "runs" / "init-ship3.safetensors").config.init == "search"
+        # A stage stopped part-way resumes from its checkpoint.
+        (tmp_path / "runs" / "real5").mkdir()
+        (tmp_path / "runs" / "real5" / "checkpoint.safetensors").touch()
+        again = subprocess.run(run.args, capture_output=True, text=True, env=env, cwd=tmp_path)
+        assert json.loads(again.stdout)["command"][-1] == "--resume"

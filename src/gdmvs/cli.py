@@ -8,6 +8,10 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from gdmvs.train import TrainConfig
 
 __all__ = ["main"]
 
@@ -55,12 +59,13 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    """The ``TrainConfig`` of parsed ``gdmvs train`` arguments."""
     from gdmvs.config import preset
-    from gdmvs.train import TrainConfig, train
+    from gdmvs.train import TrainConfig
 
     dataset = "synthetic" if args.data == "synthetic" else args.dataset
-    cfg = TrainConfig(
+    return TrainConfig(
         out=args.out,
         data=args.data,
         dataset=dataset,
@@ -94,6 +99,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         gamma=args.gamma,
         synthetic_offset=args.synthetic_offset,
     )
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from gdmvs.train import train
+
+    cfg = _train_config(args)
     train(cfg, resume=args.resume, max_steps=args.max_steps, progress=not args.no_progress)
     return 0
 
