@@ -13,7 +13,9 @@ from git history (``runs/init-bundled.safetensors``: the first bundled
 weights, commit 2f5ca82; ``runs/init-ship3.safetensors``: the 8700-step
 weights, commit dc61002). A stage that was stopped early gets the same
 ``--max-steps``; a stage whose checkpoint exists resumes (``--resume``), which
-gives what an uninterrupted run gives.
+gives what an uninterrupted run gives. After ``--run`` the stage's ``log.csv``
+is copied to ``docs/figures/data/lineage/<stage>.csv``, where the figures
+can be redrawn from.
 
 The code has changed since the early stages ran (the procedural scenes and
 the search initialisation among other things), so a re-run follows the
@@ -27,6 +29,7 @@ import json
 import os
 import re
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +44,7 @@ FROM_GIT = {
     "runs/init-bundled.safetensors": ("runs/init-bundled.safetensors", "2f5ca82"),
     "gdmvs-small-synthetic.safetensors": ("runs/init-ship3.safetensors", "dc61002"),
 }
+LOGS = ROOT / "docs" / "figures" / "data" / "lineage"  # each re-run stage's log.csv
 _STOPPED = re.compile(r"\(stopped (?:at|after) step (\d+)\)")
 _REMARK = re.compile(r"\s*\([^)]*\)")
 
@@ -121,6 +125,10 @@ def main() -> None:
     if args.run:
         sys.stdout.flush()
         subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        # The log goes where the figures read it, so that the repo can keep it.
+        out = Path(cmd[cmd.index("--out") + 1])
+        LOGS.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(out / "log.csv", LOGS / f"{args.stage}.csv")
 
 
 if __name__ == "__main__":

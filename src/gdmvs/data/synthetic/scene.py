@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -219,10 +219,17 @@ def _materials(d: _Draw, n_objects: int) -> list[dict[str, Any]]:
     return mats
 
 
-def _light(d: _Draw) -> Tensor:
-    """A unit direction ``(3,)`` towards the light, 25-80 degrees above the horizon."""
+class _Lighting(NamedTuple):
+    direction: Tensor  # (3,) float64, unit, towards the light
+    colour: Tensor  # (3,) float64
+    ambient: float
+    bg_gain: float  # the unlit background's brightness
+
+
+def _lighting(d: _Draw) -> _Lighting:
+    """A light 25-80 degrees above the horizon, slightly tinted, and the ambient level."""
     light_el, light_az = math.radians(d.u(25.0, 80.0)), d.u(0.0, 2 * math.pi)
-    return torch.tensor(
+    direction = torch.tensor(
         [
             math.cos(light_el) * math.cos(light_az),
             math.cos(light_el) * math.sin(light_az),
@@ -230,6 +237,8 @@ def _light(d: _Draw) -> Tensor:
         ],
         dtype=torch.float64,
     )
+    colour = 1.0 + d.ut(-0.05, 0.05, 3)
+    return _Lighting(direction, colour, d.u(0.25, 0.5), d.u(0.6, 1.0))
 
 
 def _stack(xs: Sequence[Tensor], *shape: int) -> Tensor:
@@ -259,7 +268,21 @@ def _build_scene(seed: int, cams: _Cameras) -> _Scene:
     ptype = [_SPHERE] * len(sph) + [_BOX] * len(box) + [_CYLINDER] * len(cyl)
     ptype += [_DISC] * len(disc) + [_GROUND, _BACKGROUND]
     mats = _materials(d, len(ptype) - 2)
-    light = _light(d)
+    return _pack(sph, box, cyl, disc, bg_radius, ptype, frames, mats, _lighting(d))
+
+
+def _pack(
+    sph: list[_Object],
+    box: list[_Object],
+    cyl: list[_Object],
+    disc: list[_Object],
+    bg_radius: float,
+    ptype: list[int],
+    frames: list[tuple[Tensor, Tensor]],
+    mats: list[dict[str, Any]],
+    light: _Lighting,
+) -> _Scene:
+    """The drawn scene as :class:`_Scene`'s float32 tables."""
 
     def mat(key: str) -> Tensor:
         vals = [m[key] for m in mats]
@@ -292,8 +315,8 @@ def _build_scene(seed: int, cams: _Cameras) -> _Scene:
         contrast=mat("contrast"),
         persist=mat("persist"),
         offset=mat("offset"),
-        light_dir=light.float(),
-        light_col=(1.0 + d.ut(-0.05, 0.05, 3)).float(),
-        ambient=d.u(0.25, 0.5),
-        bg_gain=d.u(0.6, 1.0),
+        light_dir=light.direction.float(),
+        light_col=light.colour.float(),
+        ambient=light.ambient,
+        bg_gain=light.bg_gain,
     )
