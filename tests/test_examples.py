@@ -219,3 +219,30 @@ def test_training_curve_draws_a_resumed_run(tmp_path):
     proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     check_png(out)
+
+
+def test_lineage_figures_redraw_from_the_committed_scores(tmp_path):
+    """docs/weights.md's lineage figures come from docs/figures/data alone."""
+    gen = load_module(ROOT / "docs" / "figures" / "make_lineage_curve.py")
+    scores = ROOT / "docs" / "figures" / "data" / "lineage_scores.csv"
+    real, held, bounds = gen.gather_scores(scores)
+    assert [b[1] for b in bounds] == [
+        "128x160",
+        "192x256",
+        "192x256",
+        "256x320",
+        "384x512",
+        "384x512",
+    ]
+    assert real[0][0] == 1.25 and real[-1][0] == 15.17 and len(real) == len(held) == 11
+    # The shipped weights' row is the one docs/weights.md quotes.
+    assert real[-1][1:] == (0.0656, 0.0215, 0.710) and held[-1][1:] == (0.0799, 0.608)
+    real5, _, bounds5 = gen.gather_scores(scores, ["real5"])
+    assert bounds5 == [(11.75, "384x512")] and real5[0] == real[5] and len(real5) == 6
+    for args in ([], ["--stages", "real5"]):
+        out = tmp_path / f"lineage{len(args)}.png"
+        cmd = [sys.executable, str(ROOT / "docs" / "figures" / "make_lineage_curve.py"), str(out)]
+        cmd += ["--scores", str(scores), *args]
+        proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        check_png(out)

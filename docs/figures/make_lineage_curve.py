@@ -1,8 +1,16 @@
 r"""Draw docs/figures/training_lineage.png: every stage of the bundled weights, against CPU-hours.
 
     python docs/figures/make_lineage_curve.py docs/figures/training_lineage.png \
+        --scores docs/figures/data/lineage_scores.csv            # from the repo alone
+    python docs/figures/make_lineage_curve.py docs/figures/training_lineage.png \
         runs/real1 runs/real2 runs/real3 runs/real4 \
-        --heldout runs/lineage_heldout.json --start-hours 1.25
+        --heldout runs/lineage_heldout.json --start-hours 1.25   # from training runs
+
+``--scores`` reads the committed checkpoint scores (one row per scored
+checkpoint: stage, size, step, cumulative CPU-hours, the real pair's mean
+AbsRel, median and delta < 1.05, the held-out AbsRel and delta < 1.05;
+``--stages real5`` keeps some stages, drawn from the end of the stage
+before). Otherwise:
 
 Each ``RUN`` is a ``gdmvs train`` output folder, in the order the stages ran.
 ``RUN/log.csv`` gives each step's wall time (x 2 cores = CPU time; a run that
@@ -79,19 +87,57 @@ def gather(
     return sorted(real), sorted(held), bounds
 
 
+def gather_scores(
+    path: Path, stages: list[str] | None = None
+) -> tuple[list[tuple[float, ...]], list[tuple[float, ...]], list[tuple[float, str]]]:
+    """What :func:`gather` returns, from a CSV of checkpoint scores (see the module docstring)."""
+    rows = list(csv.DictReader(path.open()))
+    real: list[tuple[float, ...]] = []
+    held: list[tuple[float, ...]] = []
+    bounds: list[tuple[float, str]] = []
+    end = 0.0  # where the stage before ended
+    for i, r in enumerate(rows):
+        first_of_stage = i == 0 or rows[i - 1]["stage"] != r["stage"]
+        if first_of_stage and i > 0:
+            end = float(rows[i - 1]["cpu_hours"])
+        if stages is not None and r["stage"] not in stages:
+            continue
+        if first_of_stage:
+            bounds.append((end, r["size"]))
+            if i > 0 and stages is not None and rows[i - 1]["stage"] not in stages:
+                _add(rows[i - 1], real, held)  # the stage's starting weights
+        _add(r, real, held)
+    return real, held, bounds
+
+
+def _add(r: dict[str, str], real: list[tuple[float, ...]], held: list[tuple[float, ...]]) -> None:
+    hours = float(r["cpu_hours"])
+    real.append(
+        (hours, float(r["real_abs_rel"]), float(r["real_median"]), float(r["real_delta_1.05"]))
+    )
+    held.append((hours, float(r["heldout_abs_rel"]), float(r["heldout_delta_1.05"])))
+
+
 def main() -> None:
     """Parse the arguments, gather every scored checkpoint, draw the two panels."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("out", type=Path)
-    p.add_argument("runs", type=Path, nargs="+")
+    p.add_argument("runs", type=Path, nargs="*")
+    p.add_argument("--scores", type=Path, help="a CSV of checkpoint scores instead of RUNS")
+    p.add_argument("--stages", nargs="+", help="with --scores: only these stages")
     p.add_argument("--heldout", type=Path, action="append", default=[])
     p.add_argument("--start-hours", type=float, default=0.0)
     args = p.parse_args()
+    if (args.scores is None) == (not args.runs):
+        p.error("give RUNS or --scores")
 
-    held_extra: dict[str, dict[str, float]] = {}
-    for f in args.heldout:
-        held_extra.update(json.loads(f.read_text())["models"])
-    real, held, bounds = gather(args.runs, held_extra, args.start_hours)
+    if args.scores is not None:
+        real, held, bounds = gather_scores(args.scores, args.stages)
+    else:
+        held_extra: dict[str, dict[str, float]] = {}
+        for f in args.heldout:
+            held_extra.update(json.loads(f.read_text())["models"])
+        real, held, bounds = gather(args.runs, held_extra, args.start_hours)
 
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True, sharex=True)
     x, a, med, d105 = zip(*real, strict=True)

@@ -1,7 +1,6 @@
-"""Draw docs/figures/training_curve.png from a run's log.csv and its real-pair scores.
+"""Draw one training run's curves from its log.csv and its real-pair scores.
 
-    python docs/figures/make_training_curve.py runs/real1 docs/figures/training_curve.png
-    python docs/figures/make_training_curve.py runs/real3 docs/figures/training_curve_256.png
+    python docs/figures/make_training_curve.py runs/real3 runs/real3/curve.png
 
 ``RUN/log.csv`` is what ``gdmvs train`` writes (held-out AbsRel at the
 training size every ``--eval-every`` steps); ``RUN/curve.jsonl`` holds one
