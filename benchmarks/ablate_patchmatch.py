@@ -55,6 +55,8 @@ ROWS: dict[str, dict[str, object]] = {
     "dense_5x5": {"window_radius": 2, "window_step": 1},
     "dense_7x7": {"window_radius": 3, "window_step": 1},
     "colour": {"colour": True},
+    "subpixel_0.5": {"subpixel_px": 0.5},
+    "subpixel_0.25": {"subpixel_px": 0.25},
     "geometric": {},
     "pass2_only": {"geometric_weight": 0.0},
 }

@@ -101,6 +101,20 @@ def test_textured_plane_recovered_from_a_seed_20_percent_off(plane, device):
     assert float(interior(res.matched).float().mean()) > 0.95
 
 
+def test_subpixel_step_moves_a_close_seed_onto_the_plane():
+    # 1% of depth is about 0.2 px of disparity here: inside the parabola's half pixel.
+    images, K, poses, depth = plane_scene((0.0, 0.0, 1.0), 2.0)
+    base = PatchMatchConfig(iters=(0,), prior_weight=0.0, fill_occluded=False, weak_match_cost=2.0)
+    errors = {}
+    for sub in (0.0, 0.5):
+        res = patchmatch_refine(
+            images, K, poses, depth * 1.01, config=base.replace(subpixel_px=sub)
+        )
+        errors[sub] = float(interior((res.depth / depth - 1).abs()).median())
+    assert abs(errors[0.0] - 0.01) < 1e-5  # no iterations, no step: the seed
+    assert errors[0.5] < 1e-3, errors
+
+
 def test_homographies_match_the_renderer():
     """At the true plane every source sees the same texture: 1 - NCC is ~0 in each."""
     images, K, poses, gt = plane_scene(*PLANES["slanted"], views=4)

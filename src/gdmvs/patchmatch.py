@@ -112,6 +112,10 @@ class PatchMatchConfig:
         geometric_iters: the ``iters`` of :func:`geometric_consistency_pass`'s
             second pass (one level at full resolution: it starts from the
             first pass's depth).
+        subpixel_px: after the last iteration, fit a parabola to each
+            pixel's cost at its plane and this many pixels either side along
+            the epipolar line, and keep the vertex where it costs less
+            (0: off).
         chunk_pixels: pixels evaluated at once; bounds the memory.
         seed: seed of the random planes (the result is deterministic).
 
@@ -148,6 +152,7 @@ class PatchMatchConfig:
     geometric_weight: float = 0.3
     geometric_max_px: float = 3.0
     geometric_iters: tuple[int, ...] = (1,)
+    subpixel_px: float = 0.0
     chunk_pixels: int = 1 << 16
     seed: int = 0
 
@@ -196,6 +201,7 @@ class PatchMatchConfig:
             "min_texture",
             "occlusion_tol",
             "weak_match_cost",
+            "subpixel_px",
         ):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v >= 0 or not math.isfinite(v):
@@ -817,6 +823,14 @@ class _State:
             out.append(costs)
         return torch.stack(out)
 
+    def costs(self, px: slice, inv: Tensor, normal: Tensor) -> tuple[Tensor, Tensor]:
+        """Photometric and total cost ``(P,)`` of planes at ``px``, under the current weights."""
+        photo, cost = torch.empty_like(inv), torch.empty_like(inv)
+        for p, j in _chunks(px, self.cfg.chunk_pixels):
+            per = _source_costs(self.sc, p, inv[j], normal[j])
+            photo[j], cost[j] = self._score(p, per, self.weights[:, p], inv[j])
+        return photo, cost
+
     def offer(self, px: slice, inv: Tensor, normal: Tensor) -> None:
         """Keep each candidate plane that costs less than the pixel's current one.
 
@@ -831,10 +845,7 @@ class _State:
         if n_ok == 0:
             return
         if 2 * n_ok > len(ok):
-            photo, cost = torch.empty_like(inv), torch.empty_like(inv)
-            for p, j in _chunks(px, cfg.chunk_pixels):
-                per = _source_costs(sc, p, inv[j], normal[j])
-                photo[j], cost[j] = self._score(p, per, self.weights[:, p], inv[j])
+            photo, cost = self.costs(px, inv, normal)
             better = ok & (cost < self.cost[px])
             self.inv[px] = torch.where(better, inv, cur)
             self.normal[px] = torch.where(better[:, None], normal, self.normal[px])
@@ -904,6 +915,33 @@ def _iterate(
                 state.offer(px, state.inv[px], _perturb_normals(state.normal[px], angle, gen))
             for _ in range(randoms):
                 state.offer(px, *_random_planes(sc, gen, px))
+
+
+def _subpixel(state: _State, cfg: PatchMatchConfig) -> None:
+    """Sub-pixel step: a parabola through the costs at the plane and ``subpixel_px`` either side.
+
+    The classic stereo refinement, along the epipolar line of the fastest
+    source with each pixel's normal kept: the costs at inverse depths
+    ``i - h, i, i + h`` (``h`` worth ``subpixel_px`` pixels) fit a parabola
+    whose vertex, within ``h`` of ``i``, is offered as a candidate (kept
+    where it costs less).
+    """
+    sc = state.sc
+    N = len(sc.order)
+    for px in (slice(0, sc.half), slice(sc.half, N)):
+        inv, normal = state.inv[px], state.normal[px]
+        h = cfg.subpixel_px / _px_per_inverse_depth(sc, px, inv)
+        sides = []
+        for sign in (-1.0, 1.0):
+            cand = inv + sign * h
+            total = state.costs(px, cand, normal)[1]
+            ok = _usable(sc, px, cand, normal)
+            sides.append(torch.where(ok, total, torch.full_like(total, math.inf)))
+        lo, hi, mid = sides[0], sides[1], state.cost[px]
+        curvature = lo - 2 * mid + hi
+        fit = torch.isfinite(curvature) & (curvature > 1e-9) & sc.textured[px]
+        off = torch.where(fit, 0.5 * (lo - hi) / curvature.clamp_min(1e-9), torch.zeros_like(lo))
+        state.offer(px, inv + off.clamp(-1, 1) * h, normal)
 
 
 def patchmatch_refine(
@@ -976,6 +1014,8 @@ def patchmatch_refine(
             seeds = [_random_planes(sc, gen)]
         state = _State(sc, seeds, cfg)
         _iterate(state, iters, cfg, gen, coarsest)
+        if finest and cfg.subpixel_px > 0:
+            _subpixel(state, cfg)
     assert state is not None
     cost = state.raster(state.photo)
     matched = state.raster(state.sc.textured) & (cost < _UNSEEN_COST)
