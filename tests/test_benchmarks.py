@@ -213,3 +213,24 @@ def test_train_lineage_rebuilds_every_recorded_stage(tmp_path):
         (tmp_path / "runs" / "real5" / "checkpoint.safetensors").touch()
         again = subprocess.run(run.args, capture_output=True, text=True, env=env, cwd=tmp_path)
         assert json.loads(again.stdout)["command"][-1] == "--resume"
+
+
+def test_training_ablation_changes_one_setting_per_row():
+    abl = _load("ablate_training.py")
+    base = abl.row_flags({})
+    assert "--init-weights" not in base and "--steps-per-epoch" not in base  # set per run
+    assert abl.ROWS["base"][1] == {}
+    for name, (_, changes) in abl.ROWS.items():
+        if name == "base":
+            continue
+        assert changes, name
+        # One setting: a flag, or the two flags of the training resolution.
+        assert len(changes) == 1 or set(changes) == {"--height", "--width"}, name
+        assert abl.row_flags(changes) != base, name
+        for flag, value in changes.items():
+            assert flag in abl.BASE, (name, flag)
+            assert value != abl.BASE[flag], (name, flag)
+    # A removed flag is gone from the command, a changed one replaced in place.
+    assert "--photo-textures" not in abl.row_flags(abl.ROWS["textures"][1])
+    flags = abl.row_flags(abl.ROWS["init"][1])
+    assert flags[flags.index("--init") + 1] == "midpoint" and flags.count("--init") == 1

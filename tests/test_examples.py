@@ -246,3 +246,30 @@ def test_lineage_figures_redraw_from_the_committed_scores(tmp_path):
         proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
         check_png(out)
+
+
+def test_ablation_figure_redraws_from_the_committed_scores(tmp_path):
+    """docs/weights.md's ablation table and figure come from docs/figures/data alone."""
+    data = ROOT / "docs" / "figures" / "data"
+    scores = json.loads((data / "ablation.json").read_text())
+    spec = importlib.util.spec_from_file_location(
+        "_abl", ROOT / "benchmarks" / "ablate_training.py"
+    )
+    assert spec is not None and spec.loader is not None
+    abl = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(abl)
+    # Every row of the driver was measured, with the flags the driver gives it today.
+    assert list(scores["rows"]) == list(abl.ROWS)
+    for name, row in scores["rows"].items():
+        assert row["flags"] == abl.row_flags(abl.ROWS[name][1]), name
+        assert (data / "ablation" / f"{name}.csv").is_file(), name
+        steps = [
+            line.split(",")[0] for line in (data / "ablation" / f"{name}.csv").read_text().split()
+        ]
+        assert steps[-1] == str(scores["steps"]), name
+    out = tmp_path / "ablation.png"
+    cmd = [sys.executable, str(ROOT / "docs" / "figures" / "make_ablation_figure.py")]
+    cmd += [str(data / "ablation.json"), str(out)]
+    proc = subprocess.run(cmd, env=child_env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    check_png(out)

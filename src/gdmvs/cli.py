@@ -408,7 +408,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--height", type=int, default=128)
     s.add_argument("--width", type=int, default=160)
     s.add_argument("--iters", type=int, nargs=2, default=[8, 2], metavar=("COARSE", "FINE"))
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="model init and real-data order (scenes: --synthetic-offset)",
+    )
     s.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
     s.add_argument("--device", help="cpu or cuda (default: cuda when available)")
     s.add_argument("--eval-every", type=int, default=0)

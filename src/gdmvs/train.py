@@ -60,7 +60,9 @@ class TrainConfig:
         num_views: views per sample (reference + sources).
         height: training image height (synthetic).
         width: training image width (synthetic).
-        seed: seeds the model init and the data order.
+        seed: seeds the model's initialisation and a real dataset's order
+            (procedural scenes are taken in order from ``synthetic_offset``, so
+            from given weights on them it changes nothing).
         bf16: autocast to bfloat16.
         device: ``"cpu"``, ``"cuda"`` or ``None`` for cuda when available.
         eval_every: held-out evaluation every this many steps (0: only at the end).
