@@ -57,6 +57,8 @@ ROWS: dict[str, dict[str, object]] = {
     "colour": {"colour": True},
     "subpixel_0.5": {"subpixel_px": 0.5},
     "subpixel_0.25": {"subpixel_px": 0.25},
+    "propagate_best4": {"propagate_best": 4},
+    "propagate_best2": {"propagate_best": 2},
     "geometric": {},
     "pass2_only": {"geometric_weight": 0.0},
 }

@@ -101,6 +101,31 @@ def test_textured_plane_recovered_from_a_seed_20_percent_off(plane, device):
     assert float(interior(res.matched).float().mean()) > 0.95
 
 
+def test_propagation_from_the_best_neighbours_only():
+    from gdmvs.patchmatch import _NEIGHBOURS, _neighbour, _prepare, _propagation_sources, _State
+
+    images, K, poses, gt = plane_scene((0.3, -0.2, 1.0), 2.2)
+    # Fewer candidates per pixel still recover the plane from a seed 20% off.
+    cfg = PatchMatchConfig(iters=(3, 3), prior_weight=0.0, propagate_best=2)
+    res = patchmatch_refine(images, K, poses, 1.2 * gt, config=cfg)
+    assert float(interior((res.depth / gt - 1).abs()).median()) < 1e-3
+    # The neighbours taken are those whose own planes cost least (a brute-force check).
+    P = poses @ G.inverse_pose(poses[:1])
+    src_T_ref = P[1:].clone()
+    sc = _prepare(images, K, src_T_ref, gt, torch.ones_like(gt), PatchMatchConfig(), None)
+    state = _State(
+        sc, [(sc.prior_inv, torch.tensor([0.0, 0.0, -1.0]).expand(len(sc.order), 3))], cfg
+    )
+    state.cost = torch.rand(len(sc.order), generator=torch.Generator().manual_seed(0))
+    px = slice(0, 50)
+    chosen = torch.stack(_propagation_sources(state, px, 3))  # (3, P)
+    near = torch.stack([_neighbour(sc, px, du, dv) for du, dv in _NEIGHBOURS])
+    for p in range(50):
+        want = sorted(near[:, p].tolist(), key=lambda j: float(state.cost[j]))[:3]
+        assert sorted(chosen[:, p].tolist()) == sorted(want)
+    assert len(_propagation_sources(state, px, 8)) == 8
+
+
 def test_subpixel_step_moves_a_close_seed_onto_the_plane():
     # 1% of depth is about 0.2 px of disparity here: inside the parabola's half pixel.
     images, K, poses, depth = plane_scene((0.0, 0.0, 1.0), 2.0)

@@ -116,6 +116,9 @@ class PatchMatchConfig:
             pixel's cost at its plane and this many pixels either side along
             the epipolar line, and keep the vertex where it costs less
             (0: off).
+        propagate_best: how many of the 8 neighbours' planes each pixel tries
+            per iteration: all 8 (Gipuma's pattern), or those whose own planes
+            cost least at their own pixels (fewer to score).
         chunk_pixels: pixels evaluated at once; bounds the memory.
         seed: seed of the random planes (the result is deterministic).
 
@@ -153,6 +156,7 @@ class PatchMatchConfig:
     geometric_max_px: float = 3.0
     geometric_iters: tuple[int, ...] = (1,)
     subpixel_px: float = 0.0
+    propagate_best: int = 8
     chunk_pixels: int = 1 << 16
     seed: int = 0
 
@@ -172,6 +176,7 @@ class PatchMatchConfig:
             "window_step": 1,
             "top_k": 1,
             "random_per_iter": 0,
+            "propagate_best": 1,
             "chunk_pixels": 1,
             "seed": 0,
         }
@@ -887,6 +892,23 @@ def _neighbour(sc: _Scene, px: slice, du: int, dv: int) -> Tensor:
     return sc.pos[v * W + u]
 
 
+def _propagation_sources(state: _State, px: slice, best: int) -> list[Tensor]:
+    """The neighbours whose planes each pixel of ``px`` tries: ``best`` of ``_NEIGHBOURS``.
+
+    With fewer than all, each pixel takes the neighbours whose own planes cost
+    least where they are (ACMH's reasoning: a plane that matches well at its
+    own pixel is the likelier one to spread), so fewer candidates are scored.
+    Returns one ``(P,)`` tensor of positions per candidate.
+    """
+    near = [_neighbour(state.sc, px, du, dv) for du, dv in _NEIGHBOURS]
+    if best >= len(near):
+        return near
+    idx = torch.stack(near)  # (8, P)
+    pick = torch.topk(state.cost[idx], best, dim=0, largest=False).indices
+    chosen = idx.gather(0, pick)
+    return list(chosen)
+
+
 def _iterate(
     state: _State, iters: int, cfg: PatchMatchConfig, gen: torch.Generator, coarsest: bool
 ) -> None:
@@ -902,10 +924,10 @@ def _iterate(
         for px in halves:
             P = px.stop - px.start
             candidates = [(state.inv[px], state.normal[px])]
-            for du, dv in _NEIGHBOURS if cfg.use_propagation else ():
-                j = _neighbour(sc, px, du, dv)
-                cand = plane_depth_at(state.inv[j], state.normal[j], sc.rays[j], sc.rays[px])
-                candidates.append((cand, state.normal[j]))
+            if cfg.use_propagation:
+                for j in _propagation_sources(state, px, cfg.propagate_best):
+                    cand = plane_depth_at(state.inv[j], state.normal[j], sc.rays[j], sc.rays[px])
+                    candidates.append((cand, state.normal[j]))
             state.select(px, candidates)
             if radius_px > 0:
                 rate = _px_per_inverse_depth(sc, px, state.inv[px])
