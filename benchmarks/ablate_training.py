@@ -35,6 +35,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from gdmvs.train import elapsed_seconds
+
 ROOT = Path(__file__).resolve().parents[1]
 FIRST_WEIGHTS_COMMIT = "2f5ca82"
 FIRST_WEIGHTS_PATH = "src/gdmvs/weights/gdmvs-small-synthetic.safetensors"
@@ -131,17 +133,8 @@ def train_row(name: str, init: Path, out: Path, steps: int, nproc: int) -> float
 
 
 def last_seconds(run: Path) -> float:
-    """Wall seconds of a run from its log.csv (a resumed run's clock restarts; undone)."""
-    import csv
-
-    total, last = 0.0, 0.0
-    with (run / "log.csv").open() as f:
-        for r in csv.DictReader(f):
-            s = float(r["seconds"])
-            if s < last:
-                total += last
-            last = s
-    return round(total + last, 1)
+    """Wall seconds of a run, resumes included (``gdmvs.train.elapsed_seconds``)."""
+    return round(max(elapsed_seconds(run / "log.csv").values()), 1)
 
 
 def score(script: str, models: list[str], *extra: str) -> dict[str, dict[str, float]]:

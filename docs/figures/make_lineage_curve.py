@@ -36,19 +36,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
+from gdmvs.train import elapsed_seconds
+
 CORES = 2
 
 
 def run_hours(run: Path) -> dict[int, float]:
     """Step -> CPU-hours since the run's start, from its log.csv (resumes undone)."""
-    hours, offset, last = {}, 0.0, 0.0
-    for r in csv.DictReader((run / "log.csv").open()):
-        s = float(r["seconds"])
-        if s < last:  # the clock restarted on --resume
-            offset += last
-        last = s
-        hours[int(r["step"])] = (offset + s) * CORES / 3600
-    return hours
+    return {step: s * CORES / 3600 for step, s in elapsed_seconds(run / "log.csv").items()}
 
 
 def gather(

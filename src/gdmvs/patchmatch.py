@@ -949,21 +949,20 @@ def _subpixel(state: _State, cfg: PatchMatchConfig) -> None:
     where it costs less).
     """
     sc = state.sc
-    N = len(sc.order)
-    for px in (slice(0, sc.half), slice(sc.half, N)):
-        inv, normal = state.inv[px], state.normal[px]
-        h = cfg.subpixel_px / _px_per_inverse_depth(sc, px, inv)
-        sides = []
-        for sign in (-1.0, 1.0):
-            cand = inv + sign * h
-            total = state.costs(px, cand, normal)[1]
-            ok = _usable(sc, px, cand, normal)
-            sides.append(torch.where(ok, total, torch.full_like(total, math.inf)))
-        lo, hi, mid = sides[0], sides[1], state.cost[px]
-        curvature = lo - 2 * mid + hi
-        fit = torch.isfinite(curvature) & (curvature > 1e-9) & sc.textured[px]
-        off = torch.where(fit, 0.5 * (lo - hi) / curvature.clamp_min(1e-9), torch.zeros_like(lo))
-        state.offer(px, inv + off.clamp(-1, 1) * h, normal)
+    px = slice(0, len(sc.order))  # every pixel at once: each step reads only its own plane
+    inv, normal = state.inv[px], state.normal[px]
+    h = cfg.subpixel_px / _px_per_inverse_depth(sc, px, inv)
+    sides = []
+    for sign in (-1.0, 1.0):
+        cand = inv + sign * h
+        total = state.costs(px, cand, normal)[1]
+        ok = _usable(sc, px, cand, normal)
+        sides.append(torch.where(ok, total, torch.full_like(total, math.inf)))
+    lo, hi, mid = sides[0], sides[1], state.cost[px]
+    curvature = lo - 2 * mid + hi
+    fit = torch.isfinite(curvature) & (curvature > 1e-9) & sc.textured[px]
+    off = torch.where(fit, 0.5 * (lo - hi) / curvature.clamp_min(1e-9), torch.zeros_like(lo))
+    state.offer(px, inv + off.clamp(-1, 1) * h, normal)
 
 
 def patchmatch_refine(

@@ -1030,8 +1030,9 @@ def write_colmap_workspace(
     views = maps.views(keys)
     if not views:
         raise SceneFormatError(maps.depth, "no depth map of this scene's views")
-    depths = [_write_workspace_view(scene, maps, v, keys[v], ws, min_confidence) for v in views]
-    _write_workspace_model(scene, views, depths, ws)
+    # Each view keeps only its size and a few hundred points for the model, not its depth.
+    written = [_write_workspace_view(scene, maps, v, keys[v], ws, min_confidence) for v in views]
+    _write_workspace_model(scene, views, written, ws)
     return [scene.names[v] for v in views]
 
 
@@ -1063,8 +1064,13 @@ def _workspace_normals(
 
 def _write_workspace_view(
     scene: Scene, maps: _DepthMaps, v: int, key: str, ws: Path, min_confidence: float | None
-) -> np.ndarray:
-    """Write view ``v``'s depth map, normal map and image into ``ws``; returns the depth."""
+) -> tuple[tuple[int, int], np.ndarray]:
+    """Write view ``v``'s depth map, normal map and image into ``ws``.
+
+    Returns:
+        ``(size (H, W), points (P, 3))``: the depth map's size and about 400 world
+        points back-projected from it, for the sparse model.
+    """
     import shutil
 
     depth = _workspace_depth(maps, key, min_confidence)
@@ -1075,11 +1081,13 @@ def _write_workspace_view(
     dest = ws / "images" / name
     dest.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(scene.image_paths[v], dest)
-    return depth
+    points = _sample_points(depth, np.asarray(scene.K[v]), np.asarray(scene.poses[v]))
+    h, w = depth.shape
+    return (h, w), points
 
 
 def _write_workspace_model(
-    scene: Scene, views: list[int], depths: list[np.ndarray], ws: Path
+    scene: Scene, views: list[int], written: list[tuple[tuple[int, int], np.ndarray]], ws: Path
 ) -> None:
     """The sparse text model of ``views`` and the stereo configuration files."""
     from gdmvs.io import write_colmap_text
@@ -1087,17 +1095,13 @@ def _write_workspace_model(
     names = [scene.names[v] for v in views]
     # COLMAP picks each image's neighbours by the 3D points they share, so the sparse
     # model gets a few hundred points per view, back-projected from the depth.
-    points = [
-        _sample_points(d, np.asarray(scene.K[v]), np.asarray(scene.poses[v]))
-        for v, d in zip(views, depths, strict=True)
-    ]
     write_colmap_text(
         ws / "sparse",
         names,
         scene.K[views],
         scene.poses[views],
-        np.concatenate(points),
-        image_size=[d.shape for d in depths],
+        np.concatenate([points for _, points in written]),
+        image_size=[size for size, _ in written],
         pixel_offset=0.0,  # COLMAP's dense code reads depth pixel (col, row) at (col, row)
     )
     for cfg in ("fusion.cfg", "patch-match.cfg"):

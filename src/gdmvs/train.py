@@ -32,6 +32,7 @@ from gdmvs.weights import load_model, save_model, write_safetensors
 
 __all__ = [
     "TrainConfig",
+    "elapsed_seconds",
     "evaluate",
     "normalized_inverse_depth",
     "sequence_loss",
@@ -468,6 +469,14 @@ def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> int:
     return int(meta["step"])
 
 
+# A run folder's files (docs in train()).
+_CHECKPOINT, _OPTIMIZER, _LOG, _FINAL = (
+    "checkpoint.safetensors",
+    "optimizer.safetensors",
+    "log.csv",
+    "final.safetensors",
+)
+
 # What log.csv holds, one row per optimiser step (held-out metrics on scoring steps only).
 LOG_FIELDS = (
     "step",
@@ -501,15 +510,15 @@ class _Run:
 
     @property
     def checkpoint_path(self) -> Path:
-        return self.out / "checkpoint.safetensors"
+        return self.out / _CHECKPOINT
 
     @property
     def optimizer_path(self) -> Path:
-        return self.out / "optimizer.safetensors"
+        return self.out / _OPTIMIZER
 
     @property
     def log_path(self) -> Path:
-        return self.out / "log.csv"
+        return self.out / _LOG
 
 
 def _build(cfg: TrainConfig, resume: bool) -> _Run:
@@ -526,12 +535,12 @@ def _build(cfg: TrainConfig, resume: bool) -> _Run:
         (out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     torch.manual_seed(cfg.seed)
     model_cfg: ModelConfig = cfg.model or preset(cfg.preset)
-    model = load_model(out / "checkpoint.safetensors") if resume else GDPoseMVS(model_cfg)
+    model = load_model(out / _CHECKPOINT) if resume else GDPoseMVS(model_cfg)
     if cfg.init_weights and not resume:
         _load_matching(model, cfg.init_weights)
     model = model.to(device).train()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step = _load_optimizer(opt, out / "optimizer.safetensors") if resume else 0
+    step = _load_optimizer(opt, out / _OPTIMIZER) if resume else 0
     net: nn.Module = model
     if dist.enabled:
         net = nn.parallel.DistributedDataParallel(
@@ -634,6 +643,31 @@ def _checkpoint(run: _Run) -> None:
     _save_optimizer(run.opt, run.step, run.optimizer_path)
 
 
+def elapsed_seconds(log: str | os.PathLike[str]) -> dict[int, float]:
+    r"""Step -> wall seconds since a run started, from its ``log.csv``.
+
+    Each process logs the seconds since it started, so a resumed run's clock
+    restarts; here the earlier processes' time is added back.
+
+    Example:
+        >>> import tempfile
+        >>> path = Path(tempfile.mkdtemp()) / "log.csv"
+        >>> _ = path.write_text("step,seconds\n1,10\n2,20\n3,5\n")  # resumed after step 2
+        >>> elapsed_seconds(path)
+        {1: 10.0, 2: 20.0, 3: 25.0}
+    """
+    seconds: dict[int, float] = {}
+    offset = last = 0.0
+    with open(log, newline="") as f:
+        for row in csv.DictReader(f):
+            s = float(row["seconds"])
+            if s < last:  # the clock restarted on --resume
+                offset += last
+            last = s
+            seconds[int(row["step"])] = offset + s
+    return seconds
+
+
 def _due(every: int, step: int, stop: int) -> bool:
     """Whether a hook that runs every ``every`` steps (0: never) and at the end runs now."""
     return (every > 0 and step % every == 0) or step == stop
@@ -698,7 +732,7 @@ def train(
     if main and run.step == total:
         save_model(
             run.model,
-            run.out / "final.safetensors",
+            run.out / _FINAL,
             metadata={"train_config": dataclasses.asdict(cfg), "step": run.step},
         )
     if run.dist.enabled:
