@@ -100,9 +100,16 @@ def test_scaling_translations_scales_depth(net, s):
     images, K, poses = scene()
     scaled = poses.clone()
     scaled[:, :3, 3] *= s
+    # The network is equivariant to rounding everywhere.
+    d1 = estimate_depth(images[0], images[1:], K, poses, model=net, refine=None).depth
+    d2 = estimate_depth(images[0], images[1:], K, scaled, model=net, refine=None).depth
+    assert float(((d2 / s - d1).abs() / d1).max()) < 1e-4
+    # The refinement too, but a pixel whose candidates tie within float32 rounding
+    # may take another path (docs/design.md): almost every pixel, not all.
     d1 = estimate_depth(images[0], images[1:], K, poses, model=net).depth
     d2 = estimate_depth(images[0], images[1:], K, scaled, model=net).depth
-    assert float(((d2 / s - d1).abs() / d1).max()) < 1e-4
+    rel = (d2 / s - d1).abs() / d1
+    assert float((rel < 1e-4).float().mean()) > 0.99 and float(rel.median()) < 1e-6
 
 
 def test_inputs_are_not_mutated_and_model_mode_restored(net):

@@ -8,6 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -234,3 +237,26 @@ def test_training_ablation_changes_one_setting_per_row():
     assert "--photo-textures" not in abl.row_flags(abl.ROWS["textures"][1])
     flags = abl.row_flags(abl.ROWS["init"][1])
     assert flags[flags.index("--init") + 1] == "midpoint" and flags.count("--init") == 1
+
+
+def test_real_breakdown_groups_partition_the_known_pixels_and_score_the_truth_clean():
+    pytest.importorskip("skimage")
+    pytest.importorskip("scipy")
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import eval_real
+        import real_breakdown
+    finally:
+        sys.path.pop(0)
+    pair = eval_real.load_pair()
+    masks = real_breakdown.groups(pair)
+    count = sum(m.astype(int) for m in masks.values())
+    assert (count == (pair.depth > 0)).all()  # every known pixel in exactly one group
+    # The left strip is outside the right image by the disparity itself.
+    assert masks["outside"][:, :5].sum() > 0.9 * (pair.depth[:, :5] > 0).sum()
+    truth = np.where(pair.depth > 0, pair.depth, 1.0)
+    rows = real_breakdown.breakdown(truth, pair, masks)
+    assert all(r["bad2"] == 0 for r in rows.values())
+    assert sum(r["share"] for r in rows.values()) == pytest.approx(1, abs=1e-3)
+    # Depth 10% too far: the disparity shrinks by ~9% plus the offset, most pixels off by 2 px.
+    assert real_breakdown.breakdown(1.1 * truth, pair, masks)["rest"]["bad2"] > 0.5

@@ -28,7 +28,7 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 OFFSETS = [(0.0, 0.0, 0.0), (-0.4, 0.05, 0.0), (0.3, -0.12, 0.05), (0.1, 0.3, -0.05)]
 
 
-def plane_scene(normal, offset, H=96, W=128, views=3, texture=True, seed=0):
+def plane_scene(normal, offset, H=96, W=128, views=3, texture=True, seed=0, offsets=OFFSETS):
     """Views of the textured plane ``n . X = offset`` (reference camera frame), rendered exactly.
 
     Each pixel's ray is intersected with the plane in float64 and the plane's
@@ -49,7 +49,7 @@ def plane_scene(normal, offset, H=96, W=128, views=3, texture=True, seed=0):
     K = K.expand(views, 3, 3).clone()
     poses = torch.eye(4, dtype=torch.float64).repeat(views, 1, 1)
     for v in range(views):
-        poses[v, :3, 3] = torch.tensor(OFFSETS[v], dtype=torch.float64)
+        poses[v, :3, 3] = torch.tensor(offsets[v], dtype=torch.float64)
     n = torch.tensor(normal, dtype=torch.float64)
     n = n / n.norm()
     a = torch.linalg.cross(n, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
@@ -166,7 +166,7 @@ def test_scaling_the_translations_scales_the_depth():
     """Equivariant up to rounding: a pixel whose candidates tie within float32 rounding
     may take another path, so the test asks for almost every pixel, not all."""
     images, K, poses, gt = plane_scene(*PLANES["slanted"])
-    cfg = PatchMatchConfig(iters=(2, 1))
+    cfg = PatchMatchConfig()
     seed = 1.1 * gt
     base = patchmatch_refine(images, K, poses, seed, config=cfg).depth
     for s in (1e-3, 1e3):
@@ -359,6 +359,81 @@ def test_occlusion_test_matches_brute_force():
     assert bool(got.any()) and not bool(got.all())
 
 
+def _rectified_row(W: int):
+    """A 2-view rectified rig of width ``W``: a point at depth z lands ``10 / z`` px left."""
+    K = torch.tensor([[20.0, 0, (W - 1) / 2], [0, 20, 1.5], [0, 0, 1]]).expand(2, 3, 3)
+    poses = torch.eye(4).repeat(2, 1, 1)
+    poses[1, 0, 3] = -0.5
+    return K, poses
+
+
+def test_fill_takes_the_surface_behind_an_occluder():
+    from gdmvs.patchmatch import _fill_from_background
+
+    W = 40
+    K, poses = _rectified_row(W)
+    depth = torch.full((4, W), 2.0)
+    depth[:, 25:] = 1.0  # a nearer step on the right
+    keep = torch.ones(4, W, dtype=torch.bool)
+    keep[:, 22:25] = False  # behind the step's left edge
+    hole = torch.where(keep, 1.0 / depth, torch.nan)
+    inv, _, at_edge = _fill_from_background(hole, torch.zeros(4, W, 3), keep, K, poses)
+    assert torch.equal(inv[:, 22:25], torch.full((4, 3), 0.5))  # the farther side, depth 2
+    assert not bool(at_edge.any())
+
+
+def test_fill_at_the_edge_of_the_sources_view():
+    """Left columns no source sees take the surface running out of view, not a far outlier."""
+    from gdmvs.patchmatch import _fill_from_background
+
+    W = 16
+    K, poses = _rectified_row(W)
+    inv = torch.full((4, W), 0.5)  # depth 2: 5 px of disparity
+    inv[:, 0] = 0.01  # a wrong far match in the first column (it lands in the source)
+    keep = torch.ones(4, W, dtype=torch.bool)
+    keep[:, 1:4] = False
+    normal = torch.zeros(4, W, 3)
+    filled, _, at_edge = _fill_from_background(inv, normal, keep, K, poses, edges=True)
+    assert torch.equal(filled[:, 1:4], torch.full((4, 3), 0.5))
+    assert torch.equal(at_edge, ~keep)
+    # Without the rule, the farther neighbour: the outlier.
+    filled, _, at_edge = _fill_from_background(inv, normal, keep, K, poses, edges=False)
+    assert torch.equal(filled[:, 1:4], torch.full((4, 3), 0.01))
+    assert not bool(at_edge.any())
+    # Scale-free: the same pixels in another unit.
+    P = poses.clone()
+    P[1, 0, 3] *= 7.0
+    filled, _, at_edge = _fill_from_background(inv, normal, keep, K, P, scale=7.0)
+    assert torch.equal(filled[:, 1:4], torch.full((4, 3), 0.5)) and torch.equal(at_edge, ~keep)
+
+
+def test_refinement_fills_the_strip_no_source_sees_from_the_surface():
+    """A seed 50% off in the left strip (out of the source's view) ends on the plane."""
+    rectified = [(0.0, 0.0, 0.0), (-0.4, 0.0, 0.0)]
+    images, K, poses, gt = plane_scene((0.0, 0.0, -1.0), -2.0, views=2, offsets=rectified)
+    # The source sits 0.4 to the right: the columns left of 100 * 0.4 / 2 = 20 px
+    # land left of its image.
+    seed = gt.clone()
+    seed[:, :16] *= 1.5
+    strip = (slice(12, -12), slice(0, 16))
+    res = patchmatch_refine(images, K, poses, seed)
+    assert bool(res.hidden[strip].all())
+    err = (res.depth[strip] / gt[strip] - 1).abs()
+    # From the nearest kept pixel of each row: most rows the plane's own depth, a few
+    # a pixel at the view's edge that the search left off.
+    assert float(err.median()) < 1e-3 and float((err < 0.1).float().mean()) > 0.9
+    # The previous rule kept the unchecked seed there.
+    old = patchmatch_refine(images, K, poses, seed, config=PatchMatchConfig(edge_fill=False))
+    assert float((old.depth[strip] / gt[strip] - 1).abs().median()) > 0.4
+
+
+def test_small_images_run_the_coarse_levels_they_are_too_small_for_at_their_coarsest():
+    images, K, poses, gt = plane_scene((0.0, 0.0, -1.0), -2.0, H=40, W=48, views=2)
+    res = patchmatch_refine(images, K, poses, gt * 1.1)  # default (2, 2, 1): no 10x12 level
+    same = patchmatch_refine(images, K, poses, gt * 1.1, config=PatchMatchConfig(iters=(4, 1)))
+    assert torch.equal(res.depth, same.depth)
+
+
 def test_bad_inputs_name_the_argument():
     images, K, poses, gt = plane_scene(*PLANES["fronto-parallel"], H=32, W=40)
     with pytest.raises(InputError, match="images"):
@@ -375,8 +450,6 @@ def test_bad_inputs_name_the_argument():
         patchmatch_refine(images, K, poses, gt.numpy())
     with pytest.raises(InputError, match="config"):
         patchmatch_refine(images, K, poses, gt, config="fast")  # type: ignore[arg-type]
-    with pytest.raises(InputError, match=r"PatchMatchConfig\.iters"):
-        patchmatch_refine(images, K, poses, gt, config=PatchMatchConfig(iters=(1, 1, 1, 1)))
     for bad in (
         {"iters": ()},
         {"iters": (1, -1)},

@@ -66,8 +66,8 @@ class PatchMatchConfig:
     Attributes:
         iters: red-black iterations (each updates every pixel once) per level
             of a pyramid, from the coarsest to the input's resolution; each
-            level halves the resolution of the next. ``(2, 1)``: two at half
-            resolution, then one at full.
+            level halves the resolution of the next. ``(2, 2, 1)``: two at a
+            quarter of the resolution, two at half, then one at full.
         window_radius: half-size of the matching window, pixels.
         window_step: distance between window samples (2: every other pixel,
             so radius 4 gives 5 x 5 samples over 9 x 9 pixels).
@@ -96,6 +96,13 @@ class PatchMatchConfig:
             below this are not matched (the prior decides there).
         fill_occluded: fill the pixels no source sees (by the final depth,
             :func:`occluded_in_all`) from the surface behind them.
+        edge_fill: with ``fill_occluded``, a pixel to fill whose nearest kept
+            neighbour on one side of its epipolar line, that neighbour's
+            depth continued to the pixel, lands outside every source image is
+            at the edge of the sources' view, not behind an occluder: it is
+            filled from that neighbour (not from the farther one) and the
+            weak-match rule leaves it alone (the seed of such a pixel is a
+            guess no source checked).
         occlusion_tol: relative depth margin of an occluder.
         weak_match_cost: a pixel whose seed no source sees (the seed's own
             occlusion estimate) keeps the seed unless the refined match there
@@ -125,14 +132,14 @@ class PatchMatchConfig:
     Example:
         >>> cfg = PatchMatchConfig()
         >>> cfg.window_samples, cfg.iters
-        (25, (2, 1))
+        (25, (2, 2, 1))
         >>> PatchMatchConfig(top_k=0)
         Traceback (most recent call last):
         ...
         gdmvs.errors.InputError: PatchMatchConfig.top_k: expected an int >= 1, got 0
     """
 
-    iters: tuple[int, ...] = (2, 1)
+    iters: tuple[int, ...] = (2, 2, 1)
     window_radius: int = 4
     window_step: int = 2
     sigma_color: float = 0.2
@@ -148,6 +155,7 @@ class PatchMatchConfig:
     random_per_iter: int = 1
     min_texture: float = 2e-3
     fill_occluded: bool = True
+    edge_fill: bool = True
     occlusion_tol: float = 0.02
     weak_match_cost: float = 0.3
     use_network_seed: bool = True
@@ -156,7 +164,7 @@ class PatchMatchConfig:
     geometric_max_px: float = 3.0
     geometric_iters: tuple[int, ...] = (1,)
     subpixel_px: float = 0.0
-    propagate_best: int = 8
+    propagate_best: int = 4
     chunk_pixels: int = 1 << 16
     seed: int = 0
 
@@ -1017,9 +1025,10 @@ def patchmatch_refine(
     src_T_ref[:, :3, 3] /= scale
     src_T_ref = src_T_ref.float()
     gen = torch.Generator(device=images.device).manual_seed(cfg.seed)
-    levels = _pyramid(images, K, depth / scale, confidence, len(cfg.iters))
+    level_iters = _level_iters(cfg.iters, *images.shape[-2:])
+    levels = _pyramid(images, K, depth / scale, confidence, len(level_iters))
     state: _State | None = None
-    for (imgs, K_l, seed_l, conf_l), iters in zip(levels, cfg.iters, strict=True):
+    for (imgs, K_l, seed_l, conf_l), iters in zip(levels, level_iters, strict=True):
         finest = imgs.shape[-2:] == images.shape[-2:]
         geo = source_depths / scale if source_depths is not None and finest else None
         sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg, geo)
@@ -1046,12 +1055,18 @@ def patchmatch_refine(
     # before the visibility steps allocate their own.
     del state, sc, seeds, levels
     hidden = occluded_in_all(scale / inv, K, P.float(), cfg.occlusion_tol, occluders=matched)
+    at_edge = torch.zeros_like(hidden)
     if cfg.fill_occluded:
-        inv, normal = _fill_from_background(inv, normal, ~hidden, K, P.float())
+        inv, normal, at_edge = _fill_from_background(
+            inv, normal, ~hidden, K, P.float(), scale, cfg.edge_fill
+        )
     # Where the seed itself is hidden from every source, a weak match found
-    # elsewhere is more likely a wrong surface than a better depth: keep the seed.
-    keep_seed = occluded_in_all(depth, K, P.float(), cfg.occlusion_tol) & (
-        cost > cfg.weak_match_cost
+    # elsewhere is more likely a wrong surface than a better depth: keep the seed
+    # (not at the edge of the sources' view, where the seed is as unchecked).
+    keep_seed = (
+        occluded_in_all(depth, K, P.float(), cfg.occlusion_tol)
+        & (cost > cfg.weak_match_cost)
+        & ~at_edge
     )
     if bool(keep_seed.any()):
         inv = torch.where(keep_seed, scale / depth, inv)
@@ -1176,10 +1191,7 @@ def occluded_in_all(
     for s in range(1, K.shape[0]):
         Xs = G.transform_points(rel[s], X)
         z = Xs[:, 2]
-        uv = G.project(Xs, K[s]).round()
-        inside = (
-            (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
-        )
+        inside, uv = _lands_inside(Xs, K[s], H, W)
         target = (uv[:, 1].clamp(0, H - 1) * W + uv[:, 0].clamp(0, W - 1)).long()
         nearest = torch.full((H * W,), math.inf, device=depth.device, dtype=depth.dtype)
         blocks = inside if occluders is None else inside & occluders.reshape(-1)
@@ -1189,21 +1201,46 @@ def occluded_in_all(
 
 
 def _fill_from_background(
-    inv: Tensor, normal: Tensor, keep: Tensor, K: Tensor, poses: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Fill the pixels outside ``keep`` from the farther of their nearest kept neighbours.
+    inv: Tensor,
+    normal: Tensor,
+    keep: Tensor,
+    K: Tensor,
+    poses: Tensor,
+    scale: float = 1.0,
+    edges: bool = True,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Fill the pixels outside ``keep`` from their nearest kept neighbours on the epipolar line.
 
     The two neighbours are searched along the epipolar line through the pixel
     in the reference image (towards and away from the epipole of the source
     with the longest baseline: the rows, for a rectified pair), where an
     occluded region meets its occluder on one side and the surface it hides
-    on the other; the farther one is the hidden surface. Pixels with no kept
-    pixel on the line within the image take the farther of their 3x3
-    neighbours, repeatedly.
+    on the other; the farther one is the hidden surface. With ``edges``, a
+    neighbour whose depth, continued to the pixel, lands outside every source
+    image (or behind it) explains the pixel better: the pixel is at the edge
+    of the sources' view (the left strip of a rectified left image), and its
+    surface is the one that runs out of view there, whatever lies beyond it
+    on the other side. Pixels with no kept pixel on the line within the image
+    take the farther of their 3x3 neighbours, repeatedly.
+
+    Args:
+        inv: ``(H, W)`` inverse depth, in the unit of ``scale`` (the depth is
+            ``scale / inv``).
+        normal: ``(H, W, 3)``.
+        keep: ``(H, W)`` bool, the pixels to keep.
+        K: ``(V, 3, 3)`` intrinsics, reference first.
+        poses: ``(V, 4, 4)`` world-to-camera poses.
+        scale: the unit of ``inv``.
+        edges: the edge rule above.
+
+    Returns:
+        ``(inv, normal, at_edge)``: the filled maps, and ``(H, W)`` bool, the
+        pixels the edge rule filled.
     """
     H, W = inv.shape
+    at_edge = torch.zeros_like(keep)
     if bool(keep.all()) or not bool(keep.any()):
-        return inv, normal
+        return inv, normal, at_edge
     rel = poses @ G.inverse_pose(poses[:1])
     centres = G.camera_centers(rel[1:])  # (S, 3) in the reference frame
     longest = int(centres.norm(dim=-1).argmax())
@@ -1213,10 +1250,11 @@ def _fill_from_background(
     d = e[:2] - pix * e[2]
     d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     flat_keep = keep.reshape(-1)
-    best = torch.full((len(todo),), math.inf, device=inv.device, dtype=inv.dtype)
-    src = torch.zeros(len(todo), dtype=torch.long, device=inv.device)
     steps = torch.arange(1, _FILL_STEPS + 1, device=inv.device, dtype=inv.dtype)
+    sides = []  # per direction: the nearest kept pixel's inverse depth (inf: none) and index
     for sign in (1.0, -1.0):
+        near = torch.full((len(todo),), math.inf, device=inv.device, dtype=inv.dtype)
+        src = torch.zeros(len(todo), dtype=torch.long, device=inv.device)
         # March outwards _FILL_STEPS pixels at a time, in chunks of pixels (bounded
         # memory), for the pixels still looking.
         looking = torch.arange(len(todo), device=inv.device)
@@ -1233,18 +1271,30 @@ def _fill_from_background(
                 found = hit.any(1)
                 first = hit.float().argmax(1)
                 j = idx[torch.arange(len(part), device=inv.device), first][found]
-                rows = part[found]
-                cand = inv.reshape(-1)[j]
-                take = cand < best[rows]
-                best[rows[take]], src[rows[take]] = cand[take], j[take]
+                near[part[found]], src[part[found]] = inv.reshape(-1)[j], j
                 # Stop where the line has left the image or a kept pixel was found.
                 still.append(part[~found & ok[:, -1]])
             looking = torch.cat(still)
             start += _FILL_STEPS
+        sides.append((near, src))
+    cand = torch.stack([near for near, _ in sides])  # (2, T)
+    srcs = torch.stack([src for _, src in sides])
+    # The farther neighbour; with the edge rule, the farther of those that run out of view.
+    rank = cand.clone()
+    if edges:
+        out = torch.stack([_out_of_view(pix, scale / near, K, rel, H, W) for near, _ in sides])
+        out &= torch.isfinite(cand)
+        rank = torch.where(out.any(0, keepdim=True) & ~out, math.inf, rank)
+        edge = out.any(0)
+    side = rank.argmin(0)
+    best = cand.gather(0, side[None])[0]
+    src = srcs.gather(0, side[None])[0]
     inv_out, normal_out = inv.reshape(-1).clone(), normal.reshape(-1, 3).clone()
     found = torch.isfinite(best)
     inv_out[todo[found]] = best[found]
     normal_out[todo[found]] = normal_out[src[found]]
+    if edges:
+        at_edge.reshape(-1)[todo[edge]] = True
     done = flat_keep.clone()
     done[todo[found]] = True
     inv_out, normal_out = inv_out.reshape(H, W), normal_out.reshape(H, W, 3)
@@ -1259,7 +1309,57 @@ def _fill_from_background(
             new[..., None], normal_out.reshape(-1, 3)[arg.reshape(-1)].reshape(H, W, 3), normal_out
         )
         done = done | new
-    return inv_out, normal_out
+    return inv_out, normal_out, at_edge
+
+
+def _out_of_view(pix: Tensor, depth: Tensor, K: Tensor, rel: Tensor, H: int, W: int) -> Tensor:
+    """``(N,)`` bool: the points at ``depth`` on the rays of ``pix`` land in no source image.
+
+    Args:
+        pix: ``(N, 2)`` reference pixels.
+        depth: ``(N,)`` z-depth (``inf`` or 0 where unknown: reported as False).
+        K: ``(V, 3, 3)``, reference first.
+        rel: ``(V, 4, 4)`` reference-to-view poses.
+        H: the images' height.
+        W: their width.
+    """
+    ok = torch.isfinite(depth) & (depth > 0)
+    X = G.unproject(pix, torch.where(ok, depth, torch.ones_like(depth)), K[0])
+    out = ok.clone()
+    for s in range(1, K.shape[0]):
+        inside, _ = _lands_inside(G.transform_points(rel[s], X), K[s], H, W)
+        out &= ~inside
+    return out
+
+
+def _lands_inside(Xs: Tensor, K: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
+    """Where camera-frame points ``(N, 3)`` land: in front and on a pixel of the image.
+
+    Returns:
+        ``(inside (N,) bool, uv (N, 2))``, ``uv`` the nearest pixel (not
+        clamped: read it only where ``inside``).
+    """
+    uv = G.project(Xs, K).round()
+    x, y = uv.unbind(-1)
+    return (Xs[:, 2] > 0) & (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1), uv
+
+
+def _level_iters(iters: tuple[int, ...], H: int, W: int) -> tuple[int, ...]:
+    """The pyramid's iterations per level for an ``H x W`` image, coarsest first.
+
+    A level is only made from one whose sides are at least
+    ``2 * _MIN_LEVEL_SIZE``; the iterations of levels an image is too small
+    for run at the coarsest level it has.
+
+    Example:
+        >>> _level_iters((2, 2, 1), 480, 640), _level_iters((2, 2, 1), 40, 300)
+        ((2, 2, 1), (4, 1))
+    """
+    fit, side = 1, min(H, W)
+    while fit < len(iters) and side >= 2 * _MIN_LEVEL_SIZE:
+        fit, side = fit + 1, side // 2
+    drop = len(iters) - fit
+    return (sum(iters[: drop + 1]), *iters[drop + 1 :])
 
 
 def _pyramid(
@@ -1274,12 +1374,6 @@ def _pyramid(
     out = [(images, K, depth, confidence)]
     for _ in range(levels - 1):
         imgs, Kl, d, c = out[-1]
-        if min(imgs.shape[-2:]) < 2 * _MIN_LEVEL_SIZE:
-            raise InputError(
-                "PatchMatchConfig.iters",
-                f"at most {len(out)} levels for an image of {tuple(images.shape[-2:])}",
-                f"{levels} levels",
-            )
         inv = F.avg_pool2d((1.0 / d)[None, None], 2)[0, 0]
         out.append(
             (
