@@ -58,7 +58,7 @@ ROWS: dict[str, dict[str, object]] = {
     "subpixel_0.5": {"subpixel_px": 0.5},
     "subpixel_0.25": {"subpixel_px": 0.25},
     "propagate_all8": {"propagate_best": 8},
-    "propagate_best2": {"propagate_best": 2},
+    "propagate_best4": {"propagate_best": 4},
     "two_levels": {"iters": (2, 1)},
     "no_edge_fill": {"edge_fill": False},
     "previous_default": {"iters": (2, 1), "propagate_best": 8, "edge_fill": False},

@@ -28,7 +28,7 @@ HELDOUT_SCENES = 5
 HELDOUT_NETWORK = {"abs_rel": 0.085, "delta_1.05": 0.58}
 HELDOUT_REFINED = {"abs_rel": 0.08, "delta_1.05": 0.70}
 REAL_ABS_REL = 0.075  # Middlebury Motorcycle at 640 px wide, network: 0.0656
-# refined: AbsRel 0.0346, bad-2 15.0%, delta < 1.01 0.732
+# refined: AbsRel 0.0344, bad-2 15.2%, delta < 1.01 0.728
 REAL_REFINED = {"abs_rel": 0.045, "bad2_pct": 18.0, "delta_1.01": 0.70}
 
 

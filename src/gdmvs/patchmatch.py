@@ -164,7 +164,7 @@ class PatchMatchConfig:
     geometric_max_px: float = 3.0
     geometric_iters: tuple[int, ...] = (1,)
     subpixel_px: float = 0.0
-    propagate_best: int = 4
+    propagate_best: int = 2
     chunk_pixels: int = 1 << 16
     seed: int = 0
 

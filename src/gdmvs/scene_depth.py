@@ -685,7 +685,7 @@ def estimate_scene_depths(
             pass (:func:`gdmvs.patchmatch.geometric_consistency_pass`): every
             view to do and its sources get a first pass (network, then
             PatchMatch), kept in memory, then each view to do is refined again
-            against its sources' first passes and written (about 1.7x the
+            against its sources' first passes and written (about 1.3x the
             time of a refined run; docs/design.md). The whole scene is one
             worker's: not with ``shard``.
 
