@@ -252,7 +252,8 @@ class PatchMatchResult(NamedTuple):
         hidden: ``(H, W)`` bool, no source sees the pixel's point (outside
             every source image, behind it, or occluded by a nearer reference
             pixel, :func:`occluded_in_all`); with ``fill_occluded`` its depth
-            was filled in from the surface behind.
+            was filled in from the surface behind, or, at the edge of the
+            sources' view (``edge_fill``), from the surface running out of it.
     """
 
     depth: Tensor
