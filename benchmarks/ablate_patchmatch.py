@@ -4,7 +4,9 @@
     python benchmarks/ablate_patchmatch.py --scenes 50 --rows default no_prior
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
-defaults) and nothing else; ``network`` is the bundled network's own output,
+defaults) and nothing else, except ``previous_default``, the three
+settings that were the defaults until the change that made today's
+(bit-identical to that output); ``network`` is the bundled network's own output,
 the seed every other row refines. ``geometric`` adds the scene's second,
 geometric-consistency pass (``geometric_consistency_pass``) to the default
 row: every view of the scene is refined first (each as the reference, the

@@ -242,13 +242,8 @@ def test_training_ablation_changes_one_setting_per_row():
 def test_real_breakdown_groups_partition_the_known_pixels_and_score_the_truth_clean():
     pytest.importorskip("skimage")
     pytest.importorskip("scipy")
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import eval_real
-        import real_breakdown
-    finally:
-        sys.path.pop(0)
-    pair = eval_real.load_pair()
+    real_breakdown = _load("real_breakdown.py")
+    pair = real_breakdown.eval_real.load_pair()
     masks = real_breakdown.groups(pair)
     count = sum(m.astype(int) for m in masks.values())
     assert (count == (pair.depth > 0)).all()  # every known pixel in exactly one group

@@ -1281,7 +1281,7 @@ def _fill_from_background(
     cand = torch.stack([near for near, _ in sides])  # (2, T)
     srcs = torch.stack([src for _, src in sides])
     # The farther neighbour; with the edge rule, the farther of those that run out of view.
-    rank = cand.clone()
+    rank = cand
     if edges:
         out = torch.stack([_out_of_view(pix, scale / near, K, rel, H, W) for near, _ in sides])
         out &= torch.isfinite(cand)
@@ -1371,6 +1371,7 @@ def _pyramid(
     Each level halves the one above by 2x2 box averaging (inverse depth for
     the seed), with intrinsics rescaled by the area convention
     (``geometry.scale_intrinsics``); an odd last row or column is dropped.
+    ``levels`` is one that fits the image (:func:`_level_iters`).
     """
     out = [(images, K, depth, confidence)]
     for _ in range(levels - 1):
