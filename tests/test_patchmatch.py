@@ -157,6 +157,73 @@ def test_homographies_match_the_renderer():
     assert float((off[both] > costs[both]).float().mean()) > 0.9
 
 
+@pytest.mark.parametrize("window", [(4, 2, 0.2), (3, 1, 0.2), (2, 1, 0.0)])
+def test_window_ncc_matches_float64_brute_force(window):
+    """The stored float16 windows give the bilateral-weighted NCC of float64 arithmetic.
+
+    Identity cameras (no baseline: every plane maps a pixel to itself), so the
+    source's window is read at the reference's own pixels; the oracle is the
+    weighted NCC over ``F.unfold`` windows in float64, sharing no code with
+    :func:`_reference_windows`. A brighter, low-contrast source (``0.2 I + 0.7``)
+    has the same NCC as the reference itself: the rounding of the stored windows,
+    were it to let that source's mean leak into the covariance, would cost
+    up to 5e-3 there (measured with the correction removed).
+    """
+    radius, step, sigma_color = window
+    cfg = PatchMatchConfig(window_radius=radius, window_step=step, sigma_color=sigma_color)
+    g = torch.Generator().manual_seed(3)
+    H, W = 20, 24
+    ref = F.interpolate(torch.rand(1, 3, 10, 12, generator=g), size=(H, W), mode="bilinear")[0]
+    other = torch.rand(3, H, W, generator=g)
+    images = torch.stack([ref, 0.2 * ref + 0.7, other])
+    K = torch.tensor([[30.0, 0, W / 2], [0, 30, H / 2], [0, 0, 1]]).expand(3, 3, 3)
+    sc = _prepare(images, K, torch.eye(4).repeat(2, 1, 1), torch.ones(H, W), torch.ones(H, W), cfg)
+    N = H * W
+    costs = _source_costs(sc, slice(0, N), torch.ones(N), torch.tensor([0.0, 0, -1]).expand(N, 3))
+    # The oracle, in raster order.
+    grey = (0.299 * images[:, 0] + 0.587 * images[:, 1] + 0.114 * images[:, 2]).double()
+    pad = F.pad(grey[:, None], (radius,) * 4, mode="replicate")
+    win = F.unfold(pad, 2 * radius + 1)  # (V, (2r+1)^2, N), row-major window
+    keep = torch.zeros(2 * radius + 1, 2 * radius + 1, dtype=torch.bool)
+    keep[::step, ::step] = True
+    win = win[:, keep.reshape(-1)]  # (V, n, N)
+    d = torch.arange(-radius, radius + 1, step, dtype=torch.float64)
+    d2 = (d[:, None] ** 2 + d[None, :] ** 2).reshape(-1, 1)
+    logw = -d2 / (2 * cfg.sigma_space**2)
+    if sigma_color > 0:
+        logw = logw - (win[0] - grey[0].reshape(1, -1)) ** 2 / (2 * sigma_color**2)
+    w = torch.softmax(logw.expand(-1, N), dim=0)
+    mean = (w * win).sum(1, keepdim=True)
+    dev = win - mean
+    var = (w * dev**2).sum(1)
+    ncc = (w * dev[0] * dev[1:]).sum(1) / (var[0] * var[1:]).sqrt()  # (S, N)
+    textured = var[0].sqrt() >= cfg.min_texture
+    # The border's centres may round to just outside the source (cost 2): left out.
+    textured &= F.pad(torch.ones(H - 2, W - 2, dtype=torch.bool), (1, 1, 1, 1)).reshape(-1)
+    got = costs[:, sc.pos].double()  # raster order
+    assert bool(textured.float().mean() > 0.7)
+    err = (got - (1 - ncc))[:, textured].abs()
+    assert float(err.max()) < 2e-3, float(err.max())
+    assert float(err.mean()) < 2e-4, float(err.mean())
+    copy = got[0, textured].abs()  # 1 - NCC of the affine copy: 0 but for rounding
+    assert float(copy.max()) < 1e-3 and float(copy.mean()) < 1e-4, (copy.max(), copy.mean())
+
+
+def test_the_state_keeps_each_planes_source_costs():
+    """The per-source costs the state keeps for its planes (scored once, when taken)
+    are those of the planes it ends with, after propagation, perturbations and
+    random planes at two levels."""
+    from gdmvs.patchmatch import _iterate, _State
+
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=48, W=64)
+    cfg = PatchMatchConfig(chunk_pixels=500)
+    sc = _prepare(images, K, poses[1:], 1.1 * gt, torch.ones_like(gt), cfg)
+    state = _State(sc, [(sc.prior_inv, torch.tensor([0.0, 0, -1]).expand(len(sc.order), 3))], cfg)
+    _iterate(state, 2, cfg, torch.Generator().manual_seed(0), coarsest=True)
+    fresh = _source_costs(sc, slice(0, len(sc.order)), state.inv, state.normal)
+    assert torch.allclose(state.per_source, fresh, rtol=0, atol=1e-5)
+
+
 def agree(a: torch.Tensor, b: torch.Tensor) -> float:
     """Share of pixels whose depths agree to 1e-4 relative."""
     return float(((a / b - 1).abs() < 1e-4).float().mean())

@@ -57,6 +57,9 @@ _UNSEEN_COST = 2.0
 _FILL_STEPS, _FILL_CHUNK = 32, 1 << 16
 # The smallest side a pyramid level may have.
 _MIN_LEVEL_SIZE = 16
+# The most window samples scored at once (PatchMatchConfig.chunk): 65536 pixels
+# of the default 25-sample window.
+_CHUNK_SAMPLES = 25 << 16
 
 
 @dataclass(frozen=True)
@@ -126,7 +129,9 @@ class PatchMatchConfig:
         propagate_best: how many of the 8 neighbours' planes each pixel tries
             per iteration: all 8 (Gipuma's pattern), or those whose own planes
             cost least at their own pixels (fewer to score).
-        chunk_pixels: pixels evaluated at once; bounds the memory.
+        chunk_pixels: pixels evaluated at once; bounds the memory. A window
+            of more than 25 samples scores proportionally fewer at once
+            (:attr:`chunk`), so that a chunk's sample arrays stay as large.
         seed: seed of the random planes (the result is deterministic).
 
     Example:
@@ -233,6 +238,21 @@ class PatchMatchConfig:
         """Samples in the matching window."""
         return len(range(-self.window_radius, self.window_radius + 1, self.window_step)) ** 2
 
+    @property
+    def chunk(self) -> int:
+        """Pixels whose planes are scored at once: ``chunk_pixels``, fewer for large windows.
+
+        A chunk's ``(pixels, samples)`` arrays are capped at :data:`_CHUNK_SAMPLES`
+        (``chunk_pixels`` of the default 25-sample window): larger ones
+        outgrow the CPU's cache (a 49-sample window scored 65536 pixels at a
+        time takes 1.25x as long as 32768 at a time, docs/performance.md).
+
+        Example:
+            >>> PatchMatchConfig().chunk, PatchMatchConfig(window_radius=3, window_step=1).chunk
+            (65536, 33436)
+        """
+        return max(1, min(self.chunk_pixels, _CHUNK_SAMPLES // self.window_samples))
+
     def replace(self, **changes: object) -> PatchMatchConfig:
         """A copy with some fields changed (configs are never mutated)."""
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
@@ -307,8 +327,10 @@ class _Scene(NamedTuple):
     pos: Tensor  # (N,) position of each raster index
     half: int  # positions [0, half) are colour 0
     uv: Tensor  # (N, 2) integer pixel coordinates
-    ref_centered: Tensor  # (N, C, n) w (I - mu) / sigma, zero where untextured
-    ref_weights: Tensor  # (N, n) window weights summing to 1; (1, n) when shared
+    ref_centered: Tensor  # (N, C, n) float16 w (I - mu) / sigma, zero where untextured
+    ref_centered_sum: Tensor  # (N, C) the sum of each pixel's ref_centered (about 0)
+    ref_weights: Tensor  # (N, n) float16 window weights; (1, n) float32 when shared
+    ref_weight_norm: Tensor  # (N,) 1 / the sum of each pixel's ref_weights; (1,) when shared
     textured: Tensor  # (N,) bool: the window has texture (else the prior decides)
     rays: Tensor  # (N, 3) K_ref^-1 [u, v, 1]
     ray_norms: Tensor  # (N,) their lengths
@@ -364,8 +386,17 @@ def _window_offsets(cfg: PatchMatchConfig, device: torch.device) -> Tensor:
 
 def _reference_windows(
     ref: Tensor, offsets: Tensor, cfg: PatchMatchConfig, pos: Tensor
-) -> tuple[Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Window weights and standardised intensities of the reference, in position order.
+
+    The two ``(N, n)`` arrays are most of the refinement's memory, so they are
+    kept in float16 (half of float32's bytes; a 49-sample window then takes
+    what 25 samples took in float32), each with a float32 correction
+    that keeps the NCC exact for the rounded values: the weights' ``1 /
+    sum`` (the sources' window means and variances use the rounded weights,
+    renormalised) and the centred values' sum (``sum_i a_i (v_i - m) = sum_i
+    a_i v_i - m sum_i a_i``, so the rounding never lets a source's mean leak
+    into the covariance).
 
     Args:
         ref: ``(C, H, W)`` the reference, grey (``C = 1``) or colour.
@@ -375,23 +406,30 @@ def _reference_windows(
             directly: no reordered copy of the ``(N, n)`` arrays is made).
 
     Returns:
-        ``(centered (N, C, n), weights (N, n) or (1, n), textured (N,))``: the
-        weights are shared by every pixel when ``sigma_color`` is 0;
-        ``centered`` is ``w (I - mu) / sigma``, divided by the number of
+        ``(centered (N, C, n) float16, centered_sum (N, C), weights (N, n)
+        float16 or (1, n), weight_norm (N,) or (1,), textured (N,))``: the
+        weights are shared by every pixel (float32, summing to 1) when
+        ``sigma_color`` is 0; ``centered`` is ``w (I - mu) / sigma`` with
+        ``w`` the renormalised rounded weights, divided by the number of
         textured channels, so that its dot product with source samples,
-        normalised by their spread, is the mean NCC.
+        centred and normalised by their spread, is the mean NCC.
     """
     C, H, W = ref.shape
     r, n = cfg.window_radius, len(offsets)
+    dev, half = ref.device, torch.float16
     pad = F.pad(ref[None], (r, r, r, r), mode="replicate")[0]
     logw0 = (-(offsets.to(ref.dtype) ** 2).sum(-1) / (2 * cfg.sigma_space**2))[None]
     shared = cfg.sigma_color == 0
-    centered = torch.empty(H * W, C, n, dtype=ref.dtype, device=ref.device)
-    weights = torch.softmax(logw0, -1) if shared else torch.empty(H * W, n, dtype=ref.dtype)
-    weights = weights.to(ref.device)
-    textured = torch.empty(H * W, dtype=torch.bool, device=ref.device)
-    # Rows in blocks of about chunk_pixels pixels: the (pixels, n) temporaries stay small.
-    rows = max(1, cfg.chunk_pixels // W)
+    centered = torch.empty(H * W, C, n, dtype=half, device=dev)
+    centered_sum = torch.empty(H * W, C, dtype=ref.dtype, device=dev)
+    if shared:
+        weights, weight_norm = torch.softmax(logw0, -1), torch.ones(1, device=dev)
+    else:
+        weights = torch.empty(H * W, n, dtype=half, device=dev)
+        weight_norm = torch.empty(H * W, dtype=ref.dtype, device=dev)
+    textured = torch.empty(H * W, dtype=torch.bool, device=dev)
+    # Rows in blocks of about cfg.chunk pixels: the (pixels, n) temporaries stay small.
+    rows = max(1, cfg.chunk // W)
     for y0 in range(0, H, rows):
         y1 = min(y0 + rows, H)
         vals = torch.stack(
@@ -399,11 +437,16 @@ def _reference_windows(
             -1,
         )
         vals = vals.reshape(C, -1, n).transpose(0, 1)  # (P, C, n)
-        logw = logw0
-        if not shared:
+        block = pos[y0 * W : y1 * W]
+        if shared:
+            w = weights
+        else:
             centre = ref[:, y0:y1].reshape(C, -1).T[..., None]
             logw = logw0 - (vals - centre).square().mean(1) / (2 * cfg.sigma_color**2)
-        w = torch.softmax(logw, dim=-1)  # (P, n), or (1, n) when shared
+            w_half = torch.softmax(logw, dim=-1).to(half)  # (P, n)
+            norm = w_half.sum(-1, dtype=ref.dtype).reciprocal()
+            weights[block], weight_norm[block] = w_half, norm
+            w = w_half * norm[:, None]  # the weights the sources' statistics use
         mu = (w[:, None] * vals).sum(-1, keepdim=True)
         sigma = (w[:, None] * (vals - mu) ** 2).sum(-1).clamp_min(0).sqrt()  # (P, C)
         ok = sigma >= max(cfg.min_texture, 1e-6)
@@ -413,12 +456,11 @@ def _reference_windows(
             torch.zeros_like(vals),
         )
         # Each channel's NCC counts by its share of the textured channels.
-        block = pos[y0 * W : y1 * W]
-        centered[block] = c / ok.sum(-1).clamp_min(1)[:, None, None]
+        c = (c / ok.sum(-1).clamp_min(1)[:, None, None]).to(half)
+        centered[block] = c
+        centered_sum[block] = c.sum(-1, dtype=ref.dtype)
         textured[block] = ok.any(-1)
-        if not shared:
-            weights[block] = w
-    return centered, weights, textured
+    return centered, centered_sum, weights, weight_norm, textured
 
 
 def _visible_inverse_depth(
@@ -468,7 +510,7 @@ def _prepare(
     cfg: PatchMatchConfig,
     src_depth: Tensor | None = None,
 ) -> _Scene:
-    V, _, H, W = images.shape
+    H, W = images.shape[-2:]
     dev = images.device
     grey = _grey(images, cfg.colour)
     offsets = _window_offsets(cfg, dev)
@@ -478,7 +520,9 @@ def _prepare(
     pos = torch.empty_like(order)
     pos[order] = torch.arange(H * W, device=dev)
     pix = pix[order]
-    centered, weights, textured = _reference_windows(grey[0], offsets, cfg, pos)
+    centered, centered_sum, weights, weight_norm, textured = _reference_windows(
+        grey[0], offsets, cfg, pos
+    )
     K_inv = torch.linalg.inv(K[0])
     rays = G._apply(K_inv, G._homogeneous(pix))
     window = torch.cat([torch.ones_like(offsets[:, :1]), offsets], -1).T.float()
@@ -500,13 +544,15 @@ def _prepare(
         half=int((~black).sum()),
         uv=pix.long(),
         ref_centered=centered,
+        ref_centered_sum=centered_sum,
         ref_weights=weights,
+        ref_weight_norm=weight_norm,
         textured=textured,
         rays=rays,
         ray_norms=rays.norm(dim=-1),
         k_inv_cols=K_inv[:, :2],
         window=window,
-        base=G._apply(M, G._homogeneous(pix).expand(V - 1, -1, -1)),
+        base=G._apply(M, G._homogeneous(pix).expand(len(M), -1, -1)),
         step=M[:, :, :2].transpose(1, 2),
         epipole=(to_grid @ K[1:] @ src_T_ref[:, :3, 3:]).squeeze(-1),
         px_per_grid=torch.tensor([max(W - 1, 1) / 2.0, max(H - 1, 1) / 2.0], device=dev),
@@ -546,9 +592,11 @@ def _source_costs(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor
     c = inv / (normal * sc.rays[px]).sum(-1)  # (P,)
     cu = c * (normal @ sc.k_inv_cols[:, 0])
     cv = c * (normal @ sc.k_inv_cols[:, 1])
-    a = sc.ref_centered[px]  # (P, C, n)
+    a = sc.ref_centered[px]  # (P, C, n) float16: each product below is float32
+    a_sum = sc.ref_centered_sum[px]  # (P, C)
     shared_w = sc.ref_weights.shape[0] == 1  # no colour term: one window for every pixel
     w = sc.ref_weights[0] if shared_w else sc.ref_weights[px]
+    norm = sc.ref_weight_norm[0] if shared_w else sc.ref_weight_norm[px][:, None]
     P, _, n = a.shape
     out = []
     for s in range(sc.base.shape[0]):
@@ -565,9 +613,9 @@ def _source_costs(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor
             var = (vals * vals) @ w - mean * mean
         else:
             wv = w[:, None] * vals
-            mean = wv.sum(-1)
-            var = (wv * vals).sum(-1) - mean * mean
-        cov = (a * vals).sum(-1)  # (P, C)
+            mean = wv.sum(-1) * norm
+            var = (wv * vals).sum(-1) * norm - mean * mean
+        cov = (a * vals).sum(-1) - mean * a_sum  # (P, C): sum_i a_i (v_i - mean)
         ncc = torch.where(var > 1e-10, cov / var.clamp_min(1e-10).sqrt(), torch.zeros_like(cov))
         ncc = ncc.sum(-1)
         inside = (col0[:, 2] > 0) & (col0[:, :2].abs() <= col0[:, 2:]).all(-1)
@@ -682,13 +730,20 @@ def _prior_cost(sc: _Scene, px: Pixels, inv: Tensor, cfg: PatchMatchConfig) -> T
     return cfg.prior_weight * sc.prior_conf[px] * huber
 
 
-def _px_per_inverse_depth(sc: _Scene, px: Pixels, inv: Tensor) -> Tensor:
+def _px_per_inverse_depth(sc: _Scene, px: Pixels, inv: Tensor, chunk: int = 1 << 16) -> Tensor:
     """``(P,)`` how fast the match moves with inverse depth, pixels per unit, fastest source.
 
     With ``x(i) = (a + i e) / (a_z + i e_z)`` the match at inverse depth ``i``,
     ``dx/di = (e a_z - a e_z) / (a_z + i e_z)^2``; the largest over the sources
     that see the point converts a perturbation in pixels to inverse depth.
+    ``chunk`` pixels at a time (the ``(S, P, 2)`` temporaries of a whole half
+    of a large image would be a peak of the refinement's memory).
     """
+    if isinstance(px, slice) and px.stop - px.start > chunk:
+        out = torch.empty_like(inv)
+        for p, j in _chunks(px, chunk):
+            out[j] = _px_per_inverse_depth(sc, p, inv[j], chunk)
+        return out
     a = sc.base[:, px]  # (S, P, 3)
     e = sc.epipole[:, None]  # (S, 1, 3)
     z = a[..., 2] + inv * e[..., 2]
@@ -748,6 +803,9 @@ class _State:
     ``weights`` are the per-pixel view weights of the current iteration
     (``view_selection="weighted"``): every candidate a pixel is offered is
     scored with them, and ``cost`` is the current plane's cost under them.
+    ``per_source`` ``(S, N)`` holds each source's cost of the current plane,
+    so that a plane is scored once when it is taken, not again at every
+    iteration (only the view weights that combine them change).
     """
 
     def __init__(
@@ -761,7 +819,8 @@ class _State:
         self.weights = torch.full((S, N), 1.0 / S, device=dev)
         self.photo = torch.empty(N, device=dev)
         self.cost = torch.empty(N, device=dev)
-        self.select(slice(0, N), seeds)
+        self.per_source = torch.empty(S, N, device=dev)
+        self.select(slice(0, N), seeds, first_is_current=False)
 
     def _score(
         self, px: Pixels, per_source: Tensor, weights: Tensor, inv: Tensor
@@ -774,15 +833,20 @@ class _State:
         photo = torch.where(self.sc.textured[px], photo, torch.ones_like(photo))
         return photo, photo + _prior_cost(self.sc, px, inv, self.cfg)
 
-    def select(self, px: slice, candidates: list[tuple[Tensor, Tensor]]) -> None:
+    def select(
+        self, px: slice, candidates: list[tuple[Tensor, Tensor]], first_is_current: bool = True
+    ) -> None:
         """Score each pixel's candidate planes together and keep the best; renew the view weights.
 
         Each candidate is ``(inv (P,), normal (P, 3))`` over the positions
         ``px``; unusable ones (behind the camera, not facing it) are never kept.
+        With ``first_is_current`` the first candidate is the pixels' current
+        plane, whose per-source costs are known (``per_source``).
         """
         cfg, sc = self.cfg, self.sc
-        for p, j in _chunks(px, cfg.chunk_pixels):
-            per = self._candidate_costs(p, j, candidates)
+        for p, j in _chunks(px, cfg.chunk):
+            known = self.per_source[:, p] if first_is_current else None
+            per = self._candidate_costs(p, j, candidates, known)
             usable = torch.stack([_usable(sc, p, inv[j], nrm[j]) for inv, nrm in candidates])
             per = torch.where(usable[:, None], per, torch.full_like(per, _UNSEEN_COST))
             weights = _view_weights(per.amin(0), cfg.view_sigma)
@@ -794,6 +858,7 @@ class _State:
             best_photo = torch.empty_like(best_cost)
             best_inv = torch.empty_like(best_cost)
             best_normal = torch.empty_like(candidates[0][1][j])
+            best_per = torch.empty_like(per[0])
             for c, (inv, nrm) in enumerate(candidates):
                 photo, total = scored[c]
                 better = usable[c] & (total < best_cost)
@@ -801,6 +866,7 @@ class _State:
                 best_photo = torch.where(better, photo, best_photo)
                 best_inv = torch.where(better, inv[j], best_inv)
                 best_normal = torch.where(better[:, None], nrm[j], best_normal)
+                best_per = torch.where(better, per[c], best_per)
             # A pixel with no usable candidate keeps the first (its current plane).
             none = torch.isinf(best_cost)
             if bool(none.any()):
@@ -808,21 +874,29 @@ class _State:
                 best_normal = torch.where(none[:, None], candidates[0][1][j], best_normal)
                 best_photo = torch.where(none, scored[0][0], best_photo)
                 best_cost = torch.where(none, scored[0][1], best_cost)
+                best_per = torch.where(none, per[0], best_per)
             self.inv[p], self.normal[p] = best_inv, best_normal
             self.photo[p], self.cost[p] = best_photo, best_cost
+            self.per_source[:, p] = best_per
 
     def _candidate_costs(
-        self, p: slice, j: slice, candidates: list[tuple[Tensor, Tensor]]
+        self,
+        p: slice,
+        j: slice,
+        candidates: list[tuple[Tensor, Tensor]],
+        first: Tensor | None = None,
     ) -> Tensor:
         """``(C, S, P)`` per-source costs of every candidate at the chunk ``p``.
 
+        ``first``: the first candidate's ``(S, P)`` costs where they are known.
         A candidate that is the first one's plane again (a neighbour that
         already shares the pixel's plane, as whole regions do once it has
         spread) is not evaluated twice: its costs are copied.
         """
         sc = self.sc
         first_inv, first_normal = candidates[0][0][j], candidates[0][1][j]
-        first = _source_costs(sc, p, first_inv, first_normal)
+        if first is None:
+            first = _source_costs(sc, p, first_inv, first_normal)
         out = [first]
         for inv, nrm in candidates[1:]:
             inv, nrm = inv[j], nrm[j]
@@ -837,13 +911,18 @@ class _State:
             out.append(costs)
         return torch.stack(out)
 
-    def costs(self, px: slice, inv: Tensor, normal: Tensor) -> tuple[Tensor, Tensor]:
-        """Photometric and total cost ``(P,)`` of planes at ``px``, under the current weights."""
+    def costs(self, px: slice, inv: Tensor, normal: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Photometric and total cost ``(P,)`` of planes at ``px``, under the current weights.
+
+        Returns ``(photo (P,), total (P,), per_source (S, P))``.
+        """
         photo, cost = torch.empty_like(inv), torch.empty_like(inv)
-        for p, j in _chunks(px, self.cfg.chunk_pixels):
+        per_source = torch.empty(self.per_source.shape[0], len(inv), device=inv.device)
+        for p, j in _chunks(px, self.cfg.chunk):
             per = _source_costs(self.sc, p, inv[j], normal[j])
+            per_source[:, j] = per
             photo[j], cost[j] = self._score(p, per, self.weights[:, p], inv[j])
-        return photo, cost
+        return photo, cost, per_source
 
     def offer(self, px: slice, inv: Tensor, normal: Tensor) -> None:
         """Keep each candidate plane that costs less than the pixel's current one.
@@ -859,25 +938,28 @@ class _State:
         if n_ok == 0:
             return
         if 2 * n_ok > len(ok):
-            photo, cost = self.costs(px, inv, normal)
+            photo, cost, per = self.costs(px, inv, normal)
             better = ok & (cost < self.cost[px])
             self.inv[px] = torch.where(better, inv, cur)
             self.normal[px] = torch.where(better[:, None], normal, self.normal[px])
             self.photo[px] = torch.where(better, photo, self.photo[px])
             self.cost[px] = torch.where(better, cost, self.cost[px])
+            self.per_source[:, px] = torch.where(better, per, self.per_source[:, px])
             return
         pick = ok.nonzero().squeeze(1)
         p, inv, normal = pick + px.start, inv[pick], normal[pick]
         photo = torch.empty_like(inv)
         cost = torch.empty_like(inv)
-        for i in range(0, len(p), cfg.chunk_pixels):
-            j = slice(i, i + cfg.chunk_pixels)
-            per = _source_costs(sc, p[j], inv[j], normal[j])
-            photo[j], cost[j] = self._score(p[j], per, self.weights[:, p[j]], inv[j])
+        per = torch.empty(self.per_source.shape[0], len(inv), device=inv.device)
+        for i in range(0, len(p), cfg.chunk):
+            j = slice(i, i + cfg.chunk)
+            per[:, j] = _source_costs(sc, p[j], inv[j], normal[j])
+            photo[j], cost[j] = self._score(p[j], per[:, j], self.weights[:, p[j]], inv[j])
         better = cost < self.cost[p]
         p = p[better]
         self.inv[p], self.normal[p] = inv[better], normal[better]
         self.photo[p], self.cost[p] = photo[better], cost[better]
+        self.per_source[:, p] = per[:, better]
 
     def raster(self, x: Tensor) -> Tensor:
         """A per-position tensor ``(N, ...)`` back in raster order ``(H, W, ...)``."""
@@ -892,8 +974,11 @@ class _State:
 _NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-5, 0), (5, 0), (0, -5), (0, 5))
 
 
-def _neighbour(sc: _Scene, px: slice, du: int, dv: int) -> Tensor:
-    """Positions of the pixels ``(du, dv)`` away from ``px`` (clamped to the image)."""
+def _neighbour(sc: _Scene, px: slice, du: int | Tensor, dv: int | Tensor) -> Tensor:
+    """Positions of the pixels ``(du, dv)`` away from ``px`` (clamped to the image).
+
+    ``du``, ``dv``: one step for every pixel, or a ``(P,)`` step per pixel.
+    """
     H, W = sc.size
     uv = sc.uv[px]
     u = (uv[:, 0] + du).clamp(0, W - 1)
@@ -907,15 +992,17 @@ def _propagation_sources(state: _State, px: slice, best: int) -> list[Tensor]:
     With fewer than all, each pixel takes the neighbours whose own planes cost
     least where they are (ACMH's reasoning: a plane that matches well at its
     own pixel is the likelier one to spread), so fewer candidates are scored.
+    Only the neighbours' costs ``(8, P)`` are held at once, not their positions.
     Returns one ``(P,)`` tensor of positions per candidate.
     """
-    near = [_neighbour(state.sc, px, du, dv) for du, dv in _NEIGHBOURS]
-    if best >= len(near):
-        return near
-    idx = torch.stack(near)  # (8, P)
-    pick = torch.topk(state.cost[idx], best, dim=0, largest=False).indices
-    chosen = idx.gather(0, pick)
-    return list(chosen)
+    sc = state.sc
+    if best >= len(_NEIGHBOURS):
+        return [_neighbour(sc, px, du, dv) for du, dv in _NEIGHBOURS]
+    costs = torch.stack([state.cost[_neighbour(sc, px, du, dv)] for du, dv in _NEIGHBOURS])
+    pick = torch.topk(costs, best, dim=0, largest=False).indices  # (best, P)
+    del costs
+    steps = torch.tensor(_NEIGHBOURS, device=pick.device)  # (8, 2)
+    return [_neighbour(sc, px, steps[k, 0], steps[k, 1]) for k in pick]
 
 
 def _iterate(
@@ -939,7 +1026,7 @@ def _iterate(
                     candidates.append((cand, state.normal[j]))
             state.select(px, candidates)
             if radius_px > 0:
-                rate = _px_per_inverse_depth(sc, px, state.inv[px])
+                rate = _px_per_inverse_depth(sc, px, state.inv[px], cfg.chunk)
                 shift = (2 * _uniform(P, gen, dev) - 1) * radius_px / rate
                 state.offer(px, state.inv[px] + shift, state.normal[px])
             if angle > 0:
@@ -960,7 +1047,7 @@ def _subpixel(state: _State, cfg: PatchMatchConfig) -> None:
     sc = state.sc
     px = slice(0, len(sc.order))  # every pixel at once: each step reads only its own plane
     inv, normal = state.inv[px], state.normal[px]
-    h = cfg.subpixel_px / _px_per_inverse_depth(sc, px, inv)
+    h = cfg.subpixel_px / _px_per_inverse_depth(sc, px, inv, cfg.chunk)
     sides = []
     for sign in (-1.0, 1.0):
         cand = inv + sign * h
