@@ -4,9 +4,11 @@
     python benchmarks/ablate_patchmatch.py --scenes 50 --rows default no_prior
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
-defaults) and nothing else, except ``previous_default``, the three
-settings that were the defaults until the change that made today's
-(bit-identical to that output); ``network`` is the bundled network's own output,
+defaults) and nothing else; ``previous_default`` is the window that was the
+default until the change that made today's (``window_radius=4,
+window_step=2``: 5 x 5 samples over 9 x 9 pixels; today's is the
+checkerboard of a 7 x 7 window, 25 samples, and ``dense_7x7`` all 49);
+``network`` is the bundled network's own output,
 the seed every other row refines. ``geometric`` adds the scene's second,
 geometric-consistency pass (``geometric_consistency_pass``) to the default
 row: every view of the scene is refined first (each as the reference, the
@@ -54,8 +56,8 @@ ROWS: dict[str, dict[str, object]] = {
     "no_weak_match_rule": {"weak_match_cost": 2.0},
     "one_level": {"iters": (3,)},
     "no_bilateral": {"sigma_color": 0.0},
-    "dense_5x5": {"window_radius": 2, "window_step": 1},
-    "dense_7x7": {"window_radius": 3, "window_step": 1},
+    "dense_5x5": {"window_radius": 2, "window_pattern": "grid"},
+    "dense_7x7": {"window_pattern": "grid"},
     "colour": {"colour": True},
     "subpixel_0.5": {"subpixel_px": 0.5},
     "subpixel_0.25": {"subpixel_px": 0.25},
@@ -63,7 +65,7 @@ ROWS: dict[str, dict[str, object]] = {
     "propagate_best4": {"propagate_best": 4},
     "two_levels": {"iters": (2, 1)},
     "no_edge_fill": {"edge_fill": False},
-    "previous_default": {"iters": (2, 1), "propagate_best": 8, "edge_fill": False},
+    "previous_default": {"window_radius": 4, "window_step": 2},
     "geometric": {},
     "pass2_only": {"geometric_weight": 0.0},
 }

@@ -9,9 +9,10 @@
 A size may carry its own view count (``480x640:2``). ``--bundled`` times the
 bundled weights instead of a random ``--preset``; ``--refine`` also times the
 PatchMatch refinement (:mod:`gdmvs.patchmatch`, default settings) of the
-network's output, once per configuration after the network's repeats, and
-reports it beside the network's time (``refine_seconds``,
-``refine_over_network``); the peak RSS is then that of the whole call. The
+network's output, after each of the network's repeats (so that a drift of
+the machine's speed hits both alike), and reports its median beside the
+network's (``refine_seconds``, ``refine_over_network``,
+``refine_seconds_all``); the peak RSS is then that of the whole call. The
 images are uniform noise, so every pixel is textured: the refinement's worst
 case.
 
@@ -81,18 +82,17 @@ def run_one(
     images, K, poses = scene(views, H, W)
     times = []
     half = getattr(torch, dtype)
+    refine_times: list[float] = []
     with torch.inference_mode(), torch.autocast("cpu", half, enabled=dtype != "float32"):
-        net(images, K, poses)  # warm-up
+        out = net(images, K, poses)  # warm-up
         for _ in range(repeats):
             t = time.perf_counter()
-            net(images, K, poses)
-            times.append(time.perf_counter() - t)
-        refine_seconds = None
-        if refine:
             out = net(images, K, poses)
-            t = time.perf_counter()
-            patchmatch_refine(images[0], K[0], poses[0], out.depth[0], out.confidence[0])
-            refine_seconds = time.perf_counter() - t
+            times.append(time.perf_counter() - t)
+            if refine:  # right after the network's run: a drift of the machine's speed hits both
+                t = time.perf_counter()
+                patchmatch_refine(images[0], K[0], poses[0], out.depth[0], out.confidence[0])
+                refine_times.append(time.perf_counter() - t)
         peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
         counter = FlopCounterMode(display=False, depth=3)
         with counter:
@@ -104,11 +104,13 @@ def run_one(
         if k != "Global" and k.count(".") <= 2 and (v_sum := sum(v.values())) > 0.01 * flops
     }
     seconds = statistics.median(times)
-    extra = {}
-    if refine_seconds is not None:
+    extra: dict[str, object] = {}
+    if refine_times:
+        refine_seconds = statistics.median(refine_times)
         extra = {
             "refine_seconds": round(refine_seconds, 3),
             "refine_over_network": round(refine_seconds / seconds, 2),
+            "refine_seconds_all": [round(t, 3) for t in refine_times],
         }
     return {
         "size": f"{H}x{W}",

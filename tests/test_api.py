@@ -105,11 +105,14 @@ def test_scaling_translations_scales_depth(net, s):
     d2 = estimate_depth(images[0], images[1:], K, scaled, model=net, refine=None).depth
     assert float(((d2 / s - d1).abs() / d1).max()) < 1e-4
     # The refinement too, but a pixel whose candidates tie within float32 rounding
-    # may take another path (docs/design.md): almost every pixel, not all.
+    # may take another path (docs/design.md): the median, 98% of the pixels to
+    # 1e-4 and 99.5% to 1%, as tests/test_patchmatch.py's `equivariant`.
     d1 = estimate_depth(images[0], images[1:], K, poses, model=net).depth
     d2 = estimate_depth(images[0], images[1:], K, scaled, model=net).depth
     rel = (d2 / s - d1).abs() / d1
-    assert float((rel < 1e-4).float().mean()) > 0.99 and float(rel.median()) < 1e-6
+    assert float(rel.median()) < 1e-6
+    assert float((rel < 1e-4).float().mean()) > 0.98
+    assert float((rel < 1e-2).float().mean()) > 0.995
 
 
 def test_inputs_are_not_mutated_and_model_mode_restored(net):

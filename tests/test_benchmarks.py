@@ -42,12 +42,15 @@ def test_bench_forward_reports_time_memory_flops_and_dtype():
 
 def test_bench_forward_times_the_refinement_beside_the_network():
     out = _run(
-        "bench_forward.py", "--bundled", "--refine", "--sizes", "64x80:2", "--repeats", "1",
+        "bench_forward.py", "--bundled", "--refine", "--sizes", "64x80:2", "--repeats", "2",
         "--scaling-views", "3",
     )  # fmt: skip
     (row,) = out["results"]
     assert out["preset"] == "bundled" and row["views"] == 2
     assert row["refine_seconds"] > 0
+    # One refinement after each of the network's runs; the medians are compared.
+    assert len(row["refine_seconds_all"]) == len(row["seconds_all"]) == 2
+    assert abs(row["refine_seconds"] - sum(row["refine_seconds_all"]) / 2) <= 1e-3
     # Both times are printed rounded to the millisecond; the ratio is of the raw times.
     ratio = row["refine_seconds"] / row["seconds"]
     assert abs(row["refine_over_network"] - ratio) <= 0.005 + 0.001 * (1 + ratio) / row["seconds"]

@@ -296,7 +296,7 @@ def _add_scene_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         "--geometric",
         action="store_true",
         help="a second, geometric-consistency PatchMatch pass over the scene's views "
-        "(better depth, about 1.3x the time; not with --shard; docs/design.md)",
+        "(better depth, about 1.3-1.5x the time; not with --shard; docs/design.md)",
     )
     s.add_argument(
         "--colmap-workspace",

@@ -58,7 +58,7 @@ _FILL_STEPS, _FILL_CHUNK = 32, 1 << 16
 # The smallest side a pyramid level may have.
 _MIN_LEVEL_SIZE = 16
 # The most window samples scored at once (PatchMatchConfig.chunk): 65536 pixels
-# of the default 25-sample window.
+# of the default 25-sample window, 33436 of a 49-sample one.
 _CHUNK_SAMPLES = 25 << 16
 
 
@@ -72,8 +72,14 @@ class PatchMatchConfig:
             level halves the resolution of the next. ``(2, 2, 1)``: two at a
             quarter of the resolution, two at half, then one at full.
         window_radius: half-size of the matching window, pixels.
-        window_step: distance between window samples (2: every other pixel,
-            so radius 4 gives 5 x 5 samples over 9 x 9 pixels).
+        window_step: distance between window samples along the rows and
+            columns (2: every other pixel, so radius 4 gives 5 x 5 samples
+            over 9 x 9 pixels, the previous default).
+        window_pattern: ``"checkerboard"``, the samples of the grid whose
+            offsets ``du + dv`` are even (radius 3, step 1: 25 samples over
+            7 x 7 pixels, the default), or ``"grid"``, all of them (radius
+            3, step 1: the dense 7 x 7 window, 49 samples). With an even
+            step every offset's sum is even: the two are the same window.
         sigma_color: bilateral weight's intensity scale (grey levels in
             [0, 1]); 0 weights the window by distance only.
         sigma_space: the window weight's spatial scale, pixels.
@@ -145,8 +151,9 @@ class PatchMatchConfig:
     """
 
     iters: tuple[int, ...] = (2, 2, 1)
-    window_radius: int = 4
-    window_step: int = 2
+    window_radius: int = 3
+    window_step: int = 1
+    window_pattern: str = "checkerboard"
     sigma_color: float = 0.2
     sigma_space: float = 4.0
     colour: bool = False
@@ -224,6 +231,12 @@ class PatchMatchConfig:
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v >= 0 or not math.isfinite(v):
                 raise InputError(f"PatchMatchConfig.{name}", "a finite number >= 0", repr(v))
+        if self.window_pattern not in ("grid", "checkerboard"):
+            raise InputError(
+                "PatchMatchConfig.window_pattern",
+                "'grid' or 'checkerboard'",
+                repr(self.window_pattern),
+            )
         if self.view_selection not in ("weighted", "topk"):
             raise InputError(
                 "PatchMatchConfig.view_selection", "'weighted' or 'topk'", repr(self.view_selection)
@@ -235,20 +248,28 @@ class PatchMatchConfig:
 
     @property
     def window_samples(self) -> int:
-        """Samples in the matching window."""
-        return len(range(-self.window_radius, self.window_radius + 1, self.window_step)) ** 2
+        """Samples in the matching window.
+
+        Example:
+            >>> PatchMatchConfig(window_pattern="grid").window_samples
+            49
+        """
+        side = range(-self.window_radius, self.window_radius + 1, self.window_step)
+        if self.window_pattern == "grid":
+            return len(side) ** 2
+        return sum((du + dv) % 2 == 0 for du in side for dv in side)
 
     @property
     def chunk(self) -> int:
         """Pixels whose planes are scored at once: ``chunk_pixels``, fewer for large windows.
 
         A chunk's ``(pixels, samples)`` arrays are capped at :data:`_CHUNK_SAMPLES`
-        (``chunk_pixels`` of the default 25-sample window): larger ones
-        outgrow the CPU's cache (a 49-sample window scored 65536 pixels at a
-        time takes 1.25x as long as 32768 at a time, docs/performance.md).
+        (65536 pixels of a 25-sample window): larger ones outgrow the CPU's
+        cache (a 49-sample window scored 65536 pixels at a time takes 1.25x
+        as long as 32768 at a time, docs/performance.md).
 
         Example:
-            >>> PatchMatchConfig().chunk, PatchMatchConfig(window_radius=3, window_step=1).chunk
+            >>> PatchMatchConfig().chunk, PatchMatchConfig(window_pattern="grid").chunk
             (65536, 33436)
         """
         return max(1, min(self.chunk_pixels, _CHUNK_SAMPLES // self.window_samples))
@@ -378,10 +399,19 @@ def _grey(images: Tensor, colour: bool) -> Tensor:
 
 
 def _window_offsets(cfg: PatchMatchConfig, device: torch.device) -> Tensor:
-    """``(n, 2)`` integer ``(du, dv)`` offsets of the sparse window, row-major."""
+    """``(n, 2)`` integer ``(du, dv)`` offsets of the window, row-major.
+
+    Example:
+        >>> cfg = PatchMatchConfig(window_radius=1, window_step=1)
+        >>> _window_offsets(cfg, torch.device("cpu")).tolist()
+        [[-1, -1], [1, -1], [0, 0], [-1, 1], [1, 1]]
+    """
     r = torch.arange(-cfg.window_radius, cfg.window_radius + 1, cfg.window_step, device=device)
     dv, du = torch.meshgrid(r, r, indexing="ij")
-    return torch.stack([du, dv], dim=-1).reshape(-1, 2)
+    offsets = torch.stack([du, dv], dim=-1).reshape(-1, 2)
+    if cfg.window_pattern == "checkerboard":
+        offsets = offsets[offsets.sum(-1) % 2 == 0]
+    return offsets
 
 
 def _reference_windows(
