@@ -254,10 +254,7 @@ class PatchMatchConfig:
             >>> PatchMatchConfig(window_pattern="grid").window_samples
             49
         """
-        side = range(-self.window_radius, self.window_radius + 1, self.window_step)
-        if self.window_pattern == "grid":
-            return len(side) ** 2
-        return sum((du + dv) % 2 == 0 for du in side for dv in side)
+        return len(_window_offsets(self, torch.device("cpu")))
 
     @property
     def chunk(self) -> int:
@@ -760,7 +757,7 @@ def _prior_cost(sc: _Scene, px: Pixels, inv: Tensor, cfg: PatchMatchConfig) -> T
     return cfg.prior_weight * sc.prior_conf[px] * huber
 
 
-def _px_per_inverse_depth(sc: _Scene, px: Pixels, inv: Tensor, chunk: int = 1 << 16) -> Tensor:
+def _px_per_inverse_depth(sc: _Scene, px: Pixels, inv: Tensor, chunk: int) -> Tensor:
     """``(P,)`` how fast the match moves with inverse depth, pixels per unit, fastest source.
 
     With ``x(i) = (a + i e) / (a_z + i e_z)`` the match at inverse depth ``i``,
