@@ -262,7 +262,7 @@ class PatchMatchConfig:
 
         A chunk's ``(pixels, samples)`` arrays are capped at :data:`_CHUNK_SAMPLES`
         (65536 pixels of a 25-sample window): larger ones outgrow the CPU's
-        cache (a 49-sample window scored 65536 pixels at a time takes 1.25x
+        cache (a 49-sample window scored 65536 pixels at a time took 1.2x
         as long as 32768 at a time, docs/performance.md).
 
         Example:
