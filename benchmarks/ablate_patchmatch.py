@@ -4,11 +4,14 @@
     python benchmarks/ablate_patchmatch.py --scenes 50 --rows default no_prior
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
-defaults) and nothing else; ``previous_default`` is the window that was the
-default until the change that made today's (``window_radius=4,
-window_step=2``: 5 x 5 samples over 9 x 9 pixels; today's is the
-checkerboard of a 7 x 7 window, 25 samples, and ``dense_7x7`` all 49);
-``network`` is the bundled network's own output,
+defaults) and nothing else, but ``previous_default``: the two settings
+that were the default until the change that made today's
+(``outside_cost=2``, a source that does not see a plane costs more than any
+match, and ``prior_weight=0.5``; ``outside_cost_2`` and ``prior_0.5`` change
+one each). ``sparse_9x9`` is the window of two changes ago
+(``window_radius=4, window_step=2``: 5 x 5 samples over 9 x 9 pixels;
+today's is the checkerboard of a 7 x 7 window, 25 samples, and
+``dense_7x7`` all 49). ``network`` is the bundled network's own output,
 the seed every other row refines. ``geometric`` adds the scene's second,
 geometric-consistency pass (``geometric_consistency_pass``) to the default
 row: every view of the scene is refined first (each as the reference, the
@@ -65,7 +68,11 @@ ROWS: dict[str, dict[str, object]] = {
     "propagate_best4": {"propagate_best": 4},
     "two_levels": {"iters": (2, 1)},
     "no_edge_fill": {"edge_fill": False},
-    "previous_default": {"window_radius": 4, "window_step": 2},
+    "no_speckles": {"speckle_size": 0},
+    "previous_default": {"outside_cost": 2.0, "prior_weight": 0.5},
+    "outside_cost_2": {"outside_cost": 2.0},
+    "prior_0.5": {"prior_weight": 0.5},
+    "sparse_9x9": {"window_radius": 4, "window_step": 2},
     "geometric": {},
     "pass2_only": {"geometric_weight": 0.0},
 }

@@ -24,7 +24,14 @@ docs/weights.md ("What limits delta < 1.05").
 
 The same groups and tolerance bins are reported for the PatchMatch
 refinement of the network's output (``"refined"``; ``--no-refine`` skips
-it), whose misses docs/design.md discusses.
+it), whose misses docs/design.md discusses. Its misses are also split by
+cause (``"misses"``, fractions of all pixels): ``hidden`` (no source sees
+the refined point: filled), ``speckle`` (removed as a speckle and filled),
+``untextured`` (no texture in the window: the prior kept the seed),
+``search`` (matched, and the true plane, from the ground truth's depth and
+normals, costs less than the one found under the same view weights: more
+search would find it) and ``data`` (matched, and the found plane costs
+less: the cost itself prefers the wrong plane).
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ from torch import Tensor
 
 from gdmvs import geometry as G
 from gdmvs.data.synthetic import heldout_scenes
-from gdmvs.patchmatch import patchmatch_refine
+from gdmvs.patchmatch import PatchMatchConfig, PatchMatchResult, patchmatch_refine, plane_costs
 from gdmvs.sampling import stride_nearest
 from gdmvs.weights import bundled_weights_path, load_model
 
@@ -137,6 +144,25 @@ def quarter_res_ceiling(gt: Tensor) -> Tensor:
     return up[0, 0]
 
 
+def miss_causes(
+    images: Tensor, K: Tensor, poses: Tensor, gt: Tensor, refined: PatchMatchResult, miss: Tensor
+) -> dict[str, Tensor]:
+    """``(H, W)`` bool masks of the refinement's misses (``miss``) by cause (module docstring)."""
+    untextured = ~refined.matched & ~refined.hidden & ~refined.speckle
+    true = plane_costs(images, K, poses, gt, G.depth_normals(gt, K[0]))
+    found = plane_costs(images, K, poses, refined.depth, refined.normals)
+    sigma = PatchMatchConfig().view_sigma  # the refinement's view weights, for both planes
+    w = torch.softmax(-torch.minimum(true, found).square() / (2 * sigma**2), dim=0)
+    search = refined.matched & ((w * true).sum(0) < (w * found).sum(0))
+    return {
+        "hidden": miss & refined.hidden,
+        "speckle": miss & refined.speckle,
+        "untextured": miss & untextured,
+        "search": miss & search,
+        "data": miss & refined.matched & ~search,
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("model", nargs="?", help="weights file (default: the bundled weights)")
@@ -159,6 +185,7 @@ def main() -> None:
     ceiling = dict.fromkeys(groups, 0)
     ref_hits = dict.fromkeys(groups, 0)
     ref_bin_hits = [0] * len(bins)
+    causes = dict.fromkeys(("hidden", "speckle", "untextured", "search", "data"), 0)
     with torch.inference_mode():
         h, w = args.size
         for s in heldout_scenes(args.scenes, h, w, args.views):
@@ -173,6 +200,8 @@ def main() -> None:
             if not args.no_refine:
                 refined = patchmatch_refine(s.images, s.K, s.poses, depth, out.confidence[0])
                 ref_hit = within(refined.depth, gt)
+                for k, m in miss_causes(s.images, s.K, s.poses, gt, refined, ~ref_hit).items():
+                    causes[k] += int(m.sum())
             for g, m in masks.items():
                 n[g] += int(m.sum())
                 hits[g] += int((hit & m).sum())
@@ -206,6 +235,7 @@ def main() -> None:
             f"{lo:g}-{hi:g}": {"delta_1.05": round(ref_bin_hits[i] / max(bin_n[i], 1), 4)}
             for i, (lo, hi) in enumerate(bins)
         },
+        "misses": {k: round(v / total, 4) for k, v in causes.items()},
     }
     print(
         json.dumps(

@@ -19,7 +19,9 @@ from gdmvs.patchmatch import (
     geometric_consistency_pass,
     occluded_in_all,
     patchmatch_refine,
+    plane_costs,
     plane_depth_at,
+    small_segments,
 )
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -143,7 +145,7 @@ def test_subpixel_step_moves_a_close_seed_onto_the_plane():
 def test_homographies_match_the_renderer():
     """At the true plane every source sees the same texture: 1 - NCC is ~0 in each."""
     images, K, poses, gt = plane_scene(*PLANES["slanted"], views=4)
-    cfg = PatchMatchConfig()
+    cfg = PatchMatchConfig(outside_cost=2.0)  # a source that does not see a plane: cost 2
     sc = _prepare(images, K, poses[1:], gt, torch.ones_like(gt), cfg)
     n = torch.tensor(PLANES["slanted"][0])
     n = (n / n.norm()).expand(len(sc.order), 3)
@@ -362,6 +364,132 @@ def test_geometric_cost_is_the_forward_backward_reprojection_error():
         assert float((got[ok] - want[ok]).abs().max()) < 0.02
 
 
+@pytest.mark.parametrize("outside_cost", [0.5, 1.25])
+def test_a_source_that_does_not_see_a_plane_costs_outside_cost(outside_cost):
+    """Which source sees a plane's point, from a float64 projection: there the cost is
+    the match's (1 - NCC plus the geometric term), elsewhere exactly ``outside_cost``."""
+    normal, offset = PLANES["slanted"]
+    images, K, poses, gt = plane_scene(normal, offset, views=3)
+    H, W = gt.shape
+    truth = plane_depths(normal, offset, K, poses, H, W)
+    costs = {}
+    for value in (outside_cost, 2.0):
+        cfg = PatchMatchConfig(outside_cost=value)
+        sc = _prepare(images, K, poses[1:], gt, torch.ones_like(gt), cfg, truth[1:].float())
+        every = slice(0, len(sc.order))
+        # Nearer than the plane: the points of many pixels leave a source's image.
+        inv = 1.5 / gt.reshape(-1)[sc.order]
+        normals = torch.tensor(normal).expand(len(inv), 3) / torch.tensor(normal).norm()
+        costs[value] = _source_costs(sc, every, inv, normals)
+    X = sc.rays.double() / inv.double()[:, None]
+    for s in range(2):
+        R, t, Ks = poses[s + 1, :3, :3].double(), poses[s + 1, :3, 3].double(), K[s + 1].double()
+        q = (X @ R.T + t) @ Ks.T
+        u, v = q[:, 0] / q[:, 2], q[:, 1] / q[:, 2]
+        margin = torch.minimum(torch.minimum(u, W - 1 - u), torch.minimum(v, H - 1 - v))
+        seen = (q[:, 2] > 0) & (margin > 1e-3)
+        unseen = (q[:, 2] <= 0) | (margin < -1e-3)
+        assert 0.1 < float(unseen.float().mean()) < 0.9  # both kinds are tested
+        assert bool((costs[outside_cost][s][unseen] == outside_cost).all())
+        assert bool((costs[2.0][s][unseen] == 2.0).all())
+        # Where the source sees it: the same cost whatever outside_cost is, a
+        # match's 1 - NCC (in [0, 2]) plus the geometric term (> 0 off the plane).
+        got = costs[outside_cost][s][seen]
+        assert torch.equal(got, costs[2.0][s][seen])
+        assert float(got.min()) > 0.0 and float(got.median()) != outside_cost
+
+
+def test_plane_costs_score_the_true_planes_and_name_bad_input():
+    """In the scene's own units (poses scaled 1000x): the true planes cost ~0 where a
+    source sees them and outside_cost where it does not; 5% nearer costs more."""
+    normal, offset = PLANES["slanted"]
+    images, K, poses, gt = plane_scene(normal, offset, views=3)
+    H, W = gt.shape
+    n = (torch.tensor(normal) / torch.tensor(normal).norm()).expand(H, W, 3)
+    scaled = poses.clone()
+    scaled[:, :3, 3] *= 1000.0
+    costs = plane_costs(images, K, scaled, 1000.0 * gt, n)
+    assert costs.shape == (2, H, W)
+    pts = G.unproject(G.pixel_grid(H, W, torch.float64), gt.double().reshape(-1), K[0].double())
+    for s in range(2):
+        uv = G.project(G.transform_points(poses[s + 1].double(), pts), K[s + 1].double())
+        lo = torch.minimum(uv[:, 0], uv[:, 1])
+        hi = torch.maximum(uv[:, 0] - (W - 1), uv[:, 1] - (H - 1))
+        seen = ((lo > 0.01) & (hi < -0.01)).reshape(H, W)
+        unseen = ((lo < -0.01) | (hi > 0.01)).reshape(H, W)
+        assert 0.05 < float(unseen.float().mean()) < 0.95  # both kinds occur
+        assert float(costs[s][seen].median()) < 0.01
+        assert bool((costs[s][unseen] == 0.5).all())
+    off = plane_costs(images, K, scaled, 1000.0 * gt / 1.05, n)
+    both = (costs != 0.5) & (off != 0.5)
+    assert float((off[both] > costs[both]).float().mean()) > 0.9
+    with pytest.raises(InputError, match="normals"):
+        plane_costs(images, K, poses, gt, n[:-1])
+    with pytest.raises(InputError, match="depth"):
+        plane_costs(images, K, poses, -gt, n)
+
+
+def test_small_segments_are_opencvs_speckles_on_a_rectified_pair():
+    """A disparity map (rate 1) against cv2.filterSpeckles, invalid pixels included."""
+    import cv2
+    import numpy as np
+
+    g = torch.Generator().manual_seed(0)
+    H, W = 60, 80
+    for max_size, max_px in ((25, 1), (60, 2), (5, 0)):
+        blocks = torch.randint(0, 6, (H // 4, W // 5), generator=g) * 3
+        disp = blocks.repeat_interleave(4, 0).repeat_interleave(5, 1)
+        disp = disp + torch.randint(0, 2, (H, W), generator=g)  # steps of 1 px inside blocks
+        invalid = torch.rand(H, W, generator=g) < 0.05
+        ours = small_segments(disp.float(), torch.ones(H, W), ~invalid, max_px, max_size)
+        d16 = disp.numpy().astype(np.int16)
+        d16[invalid.numpy()] = -1
+        theirs = d16.copy()
+        cv2.filterSpeckles(theirs, -1, max_size, max_px)
+        want = torch.from_numpy((theirs == -1) & (d16 != -1))
+        assert 0.01 < float(want.float().mean()) < 0.95  # both kinds of segment occur
+        assert torch.equal(ours, want)
+
+
+def test_small_segments_keep_a_slanted_plane_whole_and_find_an_island_on_it():
+    normal, offset = PLANES["slanted"]
+    H, W = 48, 64
+    f = 100.0
+    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    inv = 1.0 / plane_depths(normal, offset, K[None], torch.eye(4)[None], H, W)[0].float()
+    rays = G.unproject(G.pixel_grid(H, W), torch.ones(H * W), K).reshape(H, W, 3)
+    n = torch.tensor(normal) / torch.tensor(normal).norm()
+    normals = n.expand(H, W, 3)
+    # The matches step by 3-6 px from pixel to pixel: a steep, wide-baseline surface.
+    rate = torch.full((H, W), 3.0 / float((inv[:, 1:] - inv[:, :-1]).abs().min()))
+    island = torch.zeros(H, W, dtype=torch.bool)
+    island[20:24, 30:35] = True
+    inv = torch.where(island, inv * 1.3, inv)
+    valid = torch.ones(H, W, dtype=torch.bool)
+    found = small_segments(inv, rate, valid, 1.0, 100, normals, rays)
+    assert torch.equal(found, island)
+    # Compared as depths, without the planes, the surface falls apart into speckles.
+    assert float(small_segments(inv, rate, valid, 1.0, 100).float().mean()) > 0.9
+
+
+def test_an_island_the_search_cannot_fix_is_removed_and_filled():
+    """An untextured patch keeps its seed (the prior alone decides there): a wrong seed
+    there is a speckle, filled from the plane around it; without the filter it stays."""
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=64, W=80)
+    images[0, :, 26:39, 34:47] = 0.5  # 13 x 13: the 7 x 7 windows of its middle 7 x 7 are flat
+    seed = gt.clone()
+    seed[26:39, 34:47] = gt[26:39, 34:47] / 1.3  # nearer: seen by the sources, not occluded
+    patch = (slice(29, 36), slice(37, 44))
+    cfg = PatchMatchConfig(iters=(2,))  # one level: no coarser view of the patch
+    res = patchmatch_refine(images, K, poses, seed, config=cfg)
+    kept = patchmatch_refine(images, K, poses, seed, config=cfg.replace(speckle_size=0))
+    rel = (res.depth[patch] / gt[patch] - 1).abs()
+    assert float(rel.max()) < 0.08  # the plane of a pixel up to 4 px away, continued
+    assert float((kept.depth[patch] / gt[patch] - 1).abs().min()) > 0.2
+    assert bool(res.speckle[patch].all()) and not bool(res.matched[patch].any())
+    assert not bool(kept.speckle.any())
+
+
 def test_geometric_pass_follows_the_sources_depth():
     """Sources whose depth says the surface is 3% farther pull the reference there."""
     normal, offset = PLANES["fronto-parallel"]
@@ -520,7 +648,8 @@ def test_refinement_fills_the_strip_no_source_sees_from_the_surface():
     seed[:, :16] *= 1.5
     strip = (slice(12, -12), slice(0, 16))
     res = patchmatch_refine(images, K, poses, seed)
-    assert bool(res.hidden[strip].all())
+    # No source sees it, or (a few pixels) its match was a speckle: filled either way.
+    assert bool((res.hidden | res.speckle)[strip].all())
     err = (res.depth[strip] / gt[strip] - 1).abs()
     # From the nearest kept pixel of each row: most rows the plane's own depth, a few
     # a pixel at the view's edge that the search left off.
@@ -561,6 +690,10 @@ def test_bad_inputs_name_the_argument():
         {"window_pattern": "hex"},
         {"prior_scale": 0.0},
         {"sigma_space": math.inf},
+        {"outside_cost": -0.5},
+        {"outside_cost": math.nan},
+        {"speckle_size": -1},
+        {"speckle_px": 0.0},
     ):
         with pytest.raises(InputError, match="PatchMatchConfig"):
             PatchMatchConfig(**bad)

@@ -597,9 +597,11 @@ def _refined_confidence(result: PatchMatchResult, network_confidence: Tensor) ->
     """A refined result's ``(H, W)`` confidence (docs/api.md, ``DepthResult``).
 
     ``1 - cost`` where the refinement matched, the network's where the window
-    had no texture, 0 where no source sees the pixel.
+    had no texture, 0 where no source sees the pixel or its match was a
+    speckle (both filled from their neighbours).
     """
-    unmatched = torch.where(result.hidden, torch.zeros_like(network_confidence), network_confidence)
+    filled = result.hidden | result.speckle
+    unmatched = torch.where(filled, torch.zeros_like(network_confidence), network_confidence)
     return torch.where(result.matched, (1.0 - result.cost).clamp(0.0, 1.0), unmatched)
 
 

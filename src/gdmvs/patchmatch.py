@@ -41,7 +41,9 @@ __all__ = [
     "geometric_consistency_pass",
     "occluded_in_all",
     "patchmatch_refine",
+    "plane_costs",
     "plane_depth_at",
+    "small_segments",
 ]
 
 # How far (pixels along the epipolar line) the visible segment's ends stay
@@ -51,7 +53,9 @@ _SEGMENT_EDGE_PX = 0.5
 # A plane is usable at a pixel when it faces the camera by more than this
 # cosine (about 84 degrees from the viewing ray at most).
 _MIN_FACING = 0.1
-# Cost of a source that does not see a hypothesis (worse than any 1 - NCC).
+# Cost of a candidate that can never be kept (behind the camera, not facing it):
+# worse than any 1 - NCC. A source that merely does not see a plane costs
+# PatchMatchConfig.outside_cost instead.
 _UNSEEN_COST = 2.0
 # The background fill marches this many pixels per pass, for this many pixels at once.
 _FILL_STEPS, _FILL_CHUNK = 32, 1 << 16
@@ -103,6 +107,19 @@ class PatchMatchConfig:
             per pixel and iteration, at the coarsest level.
         min_texture: reference windows whose intensity standard deviation is
             below this are not matched (the prior decides there).
+        outside_cost: the cost of a plane in a source that does not see it
+            (the window's centre lands outside that image or behind the
+            camera): no evidence, so about what a wrong plane's best chance
+            match costs (NCC 0.5), not a penalty; 2 (worse than any match)
+            was the previous default.
+        speckle_size: after the search, segments of at most this many pixels
+            are removed and filled like the occluded pixels (OpenCV's speckle
+            filter, which SGBM pipelines run, for any number of views); 0
+            turns it off. Two 4-neighbours are in one segment when their
+            matches differ by at most ``speckle_px`` pixels along the
+            epipolar line of the source where the match moves fastest
+            (:func:`small_segments`).
+        speckle_px: see ``speckle_size``.
         fill_occluded: fill the pixels no source sees (by the final depth,
             :func:`occluded_in_all`) from the surface behind them.
         edge_fill: with ``fill_occluded``, a pixel to fill whose nearest kept
@@ -160,12 +177,15 @@ class PatchMatchConfig:
     view_selection: str = "weighted"
     view_sigma: float = 0.2
     top_k: int = 2
-    prior_weight: float = 0.5
+    prior_weight: float = 0.25
     prior_scale: float = 0.1
     perturb_px: float = 2.0
     perturb_normal: float = 0.3
     random_per_iter: int = 1
     min_texture: float = 2e-3
+    outside_cost: float = 0.5
+    speckle_size: int = 100
+    speckle_px: float = 1.0
     fill_occluded: bool = True
     edge_fill: bool = True
     occlusion_tol: float = 0.02
@@ -197,6 +217,7 @@ class PatchMatchConfig:
             "top_k": 1,
             "random_per_iter": 0,
             "propagate_best": 1,
+            "speckle_size": 0,
             "chunk_pixels": 1,
             "seed": 0,
         }
@@ -224,6 +245,7 @@ class PatchMatchConfig:
             "perturb_px",
             "perturb_normal",
             "min_texture",
+            "outside_cost",
             "occlusion_tol",
             "weak_match_cost",
             "subpixel_px",
@@ -241,7 +263,7 @@ class PatchMatchConfig:
             raise InputError(
                 "PatchMatchConfig.view_selection", "'weighted' or 'topk'", repr(self.view_selection)
             )
-        for name in ("sigma_space", "prior_scale", "view_sigma", "geometric_max_px"):
+        for name in ("sigma_space", "prior_scale", "view_sigma", "geometric_max_px", "speckle_px"):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v > 0 or not math.isfinite(v):
                 raise InputError(f"PatchMatchConfig.{name}", "a finite number > 0", repr(v))
@@ -292,6 +314,9 @@ class PatchMatchResult(NamedTuple):
             pixel, :func:`occluded_in_all`); with ``fill_occluded`` its depth
             was filled in from the surface behind, or, at the edge of the
             sources' view (``edge_fill``), from the surface running out of it.
+        speckle: ``(H, W)`` bool, pixels some source sees whose match was a
+            small segment (``speckle_size``, :func:`small_segments`),
+            removed and filled like the hidden ones.
     """
 
     depth: Tensor
@@ -299,6 +324,7 @@ class PatchMatchResult(NamedTuple):
     cost: Tensor
     matched: Tensor
     hidden: Tensor
+    speckle: Tensor
 
 
 def plane_depth_at(inv_depth: Tensor, normal: Tensor, ray_from: Tensor, ray_to: Tensor) -> Tensor:
@@ -364,6 +390,7 @@ class _Scene(NamedTuple):
     prior_inv: Tensor  # (N,) the network's inverse depth
     prior_conf: Tensor  # (N,) the network's confidence
     geo: _Geometric | None  # the sources' depth maps, for the geometric-consistency term
+    outside_cost: float  # a source's cost of a plane it does not see
 
 
 class _Geometric(NamedTuple):
@@ -600,6 +627,7 @@ def _prepare(
             weight=cfg.geometric_weight,
             max_px=cfg.geometric_max_px,
         ),
+        outside_cost=cfg.outside_cost,
     )
 
 
@@ -614,7 +642,7 @@ def _source_costs(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor
     ``M = K_s R K_ref^-1`` and ``e = K_s t``. So the window is one small
     matrix product per pixel, ``(3, 3) @ (3, n)``, done for the chunk as one
     ``mm``. A source that sees the window's centre behind it or outside its
-    image costs :data:`_UNSEEN_COST`.
+    image costs ``outside_cost`` (and has no geometric term).
     """
     c = inv / (normal * sc.rays[px]).sum(-1)  # (P,)
     cu = c * (normal @ sc.k_inv_cols[:, 0])
@@ -625,7 +653,7 @@ def _source_costs(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor
     w = sc.ref_weights[0] if shared_w else sc.ref_weights[px]
     norm = sc.ref_weight_norm[0] if shared_w else sc.ref_weight_norm[px][:, None]
     P, _, n = a.shape
-    out = []
+    out, seen = [], []
     for s in range(sc.base.shape[0]):
         e = sc.epipole[s]
         col0 = torch.addcmul(sc.base[s, px], inv[:, None], e)
@@ -646,12 +674,12 @@ def _source_costs(sc: _Scene, px: Pixels, inv: Tensor, normal: Tensor) -> Tensor
         ncc = torch.where(var > 1e-10, cov / var.clamp_min(1e-10).sqrt(), torch.zeros_like(cov))
         ncc = ncc.sum(-1)
         inside = (col0[:, 2] > 0) & (col0[:, :2].abs() <= col0[:, 2:]).all(-1)
-        out.append(torch.where(inside, 1.0 - ncc.clamp(-1, 1), torch.full_like(ncc, _UNSEEN_COST)))
+        out.append(1.0 - ncc.clamp(-1, 1))
+        seen.append(inside)
     costs = torch.stack(out)
     if sc.geo is not None:
-        seen = costs < _UNSEEN_COST
-        costs = torch.where(seen, costs + _geometric_costs(sc, sc.geo, px, inv), costs)
-    return costs
+        costs = costs + _geometric_costs(sc, sc.geo, px, inv)
+    return torch.where(torch.stack(seen), costs, torch.full_like(costs, sc.outside_cost))
 
 
 def _geometric_costs(sc: _Scene, geo: _Geometric, px: Pixels, inv: Tensor) -> Tensor:
@@ -1133,12 +1161,7 @@ def patchmatch_refine(
     images, K, poses, depth, confidence = _check(images, K, poses, depth, confidence)
     if source_depths is not None:
         source_depths = _check_source_depths(source_depths, images)
-    poses = poses.double()
-    P = poses @ G.inverse_pose(poses[:1])  # reference camera as the world
-    scale = float(G.scene_scale(P[None])[0])
-    src_T_ref = P[1:].clone()
-    src_T_ref[:, :3, 3] /= scale
-    src_T_ref = src_T_ref.float()
+    P, scale, src_T_ref = _scene_frame(poses)
     gen = torch.Generator(device=images.device).manual_seed(cfg.seed)
     level_iters = _level_iters(cfg.iters, *images.shape[-2:])
     levels = _pyramid(images, K, depth / scale, confidence, len(level_iters))
@@ -1163,17 +1186,30 @@ def patchmatch_refine(
             _subpixel(state, cfg)
     assert state is not None
     cost = state.raster(state.photo)
+    # A plane no source sees costs outside_cost, below _UNSEEN_COST unless set to 2:
+    # such a pixel counts as matched here, and occluded_in_all hides it below.
     matched = state.raster(state.sc.textured) & (cost < _UNSEEN_COST)
     inv = state.raster(state.inv)
     normal = state.raster(state.normal)
+    speckles = cfg.fill_occluded and cfg.speckle_size > 0
+    if speckles:
+        every = slice(0, len(state.inv))
+        rate = state.raster(_px_per_inverse_depth(sc, every, state.inv, cfg.chunk))
     # The per-position arrays (windows, weights, rays: most of the memory) go now,
     # before the visibility steps allocate their own.
     del state, sc, seeds, levels
     hidden = occluded_in_all(scale / inv, K, P.float(), cfg.occlusion_tol, occluders=matched)
-    at_edge = torch.zeros_like(hidden)
+    at_edge = speckle = torch.zeros_like(hidden)
+    if speckles:
+        H, W = inv.shape
+        grid = G.pixel_grid(H, W, inv.dtype, inv.device)
+        rays = G.unproject(grid, torch.ones(H * W, dtype=inv.dtype, device=inv.device), K[0])
+        speckle = small_segments(
+            inv, rate, ~hidden, cfg.speckle_px, cfg.speckle_size, normal, rays.reshape(H, W, 3)
+        )
     if cfg.fill_occluded:
         inv, normal, at_edge = _fill_from_background(
-            inv, normal, ~hidden, K, P.float(), scale, cfg.edge_fill
+            inv, normal, ~hidden & ~speckle, K, P.float(), scale, cfg.edge_fill
         )
     # Where the seed itself is hidden from every source, a weak match found
     # elsewhere is more likely a wrong surface than a better depth: keep the seed
@@ -1187,13 +1223,83 @@ def patchmatch_refine(
         inv = torch.where(keep_seed, scale / depth, inv)
         normal = torch.where(keep_seed[..., None], G.depth_normals(depth, K[0]), normal)
         hidden = hidden | keep_seed
+        speckle = speckle & ~keep_seed
     return PatchMatchResult(
         depth=scale / inv,
         normals=normal,
         cost=cost,
-        matched=matched & ~hidden,
+        matched=matched & ~hidden & ~speckle,
         hidden=hidden,
+        speckle=speckle,
     )
+
+
+def _scene_frame(poses: Tensor) -> tuple[Tensor, float, Tensor]:
+    """The refinement's frame: the reference camera as the world, translations over the scale.
+
+    ``(V, 4, 4)`` poses -> the poses in the reference's frame (float64), the
+    scene scale, and ``(S, 4, 4)`` float32 source-from-reference poses with
+    translations divided by the scale (the network's normalisation: what
+    makes the search scale-free).
+    """
+    poses = poses.double()
+    P = poses @ G.inverse_pose(poses[:1])  # reference camera as the world
+    scale = float(G.scene_scale(P[None])[0])
+    src_T_ref = P[1:].clone()
+    src_T_ref[:, :3, 3] /= scale
+    return P, scale, src_T_ref.float()
+
+
+def plane_costs(
+    images: Tensor,
+    K: Tensor,
+    poses: Tensor,
+    depth: Tensor,
+    normals: Tensor,
+    config: PatchMatchConfig | None = None,
+) -> Tensor:
+    """Each source's photometric cost of given planes, as the refinement scores them.
+
+    The per-source ``1 - NCC`` of :func:`patchmatch_refine`'s window at full
+    resolution, without the prior or the view weights: to inspect how well
+    the images support a depth map (the ground truth's planes against a
+    result's, say: ``benchmarks/heldout_breakdown.py``).
+
+    Args:
+        images: ``(V, 3, H, W)`` in [0, 1], view 0 the reference.
+        K: ``(V, 3, 3)`` intrinsics.
+        poses: ``(V, 4, 4)`` world-to-camera poses.
+        depth: ``(H, W)`` positive z-depth of the planes.
+        normals: ``(H, W, 3)`` their unit normals, reference camera frame
+            (:attr:`PatchMatchResult.normals`, or ``geometry.depth_normals``).
+        config: the window, colour and ``outside_cost`` settings; default
+            :class:`PatchMatchConfig()`.
+
+    Returns:
+        ``(V - 1, H, W)`` costs in [0, 2]: ``outside_cost`` where the source
+        does not see the plane, 1 where the reference window has no texture.
+
+    Raises:
+        InputError: bad shapes or values, naming the argument.
+    """
+    from gdmvs.errors import check_shape
+
+    cfg = config or PatchMatchConfig()
+    if not isinstance(cfg, PatchMatchConfig):
+        raise InputError("config", "a PatchMatchConfig", type(cfg).__name__)
+    images, K, poses, depth, ones = _check(images, K, poses, depth, None)
+    H, W = depth.shape
+    check_shape(normals, "normals", (H, W, 3))
+    _, scale, src_T_ref = _scene_frame(poses)
+    sc = _prepare(images, K, src_T_ref, depth / scale, ones, cfg)
+    inv = (scale / depth).reshape(-1)[sc.order]
+    n = normals.to(depth).reshape(-1, 3)[sc.order]
+    out = torch.empty(len(src_T_ref), H * W, device=depth.device)
+    for p, j in _chunks(slice(0, len(inv)), cfg.chunk):
+        out[:, j] = _source_costs(sc, p, inv[j], n[j])
+    raster = torch.empty_like(out)
+    raster[:, sc.order] = out
+    return raster.reshape(-1, H, W)
 
 
 def geometric_consistency_pass(
@@ -1315,6 +1421,91 @@ def occluded_in_all(
     return ~seen.reshape(H, W)
 
 
+def small_segments(
+    inv: Tensor,
+    rate: Tensor,
+    valid: Tensor,
+    max_px: float,
+    max_size: int,
+    normals: Tensor | None = None,
+    rays: Tensor | None = None,
+) -> Tensor:
+    """Pixels of the small segments of an inverse-depth map: a speckle filter for any views.
+
+    Two 4-neighbours are in one segment when both are ``valid`` and their
+    matches differ by at most ``max_px`` pixels, ``|i_a - i_b| max(r_a, r_b)
+    <= max_px`` with ``r`` how many pixels the match moves per unit of inverse
+    depth (in the source where it moves fastest); a segment of at most
+    ``max_size`` pixels is a speckle. For a rectified pair (``i`` the
+    disparity, ``r = 1``) this is OpenCV's ``filterSpeckles`` (tested
+    against it). With ``normals``, a neighbour is compared with the pixel's
+    plane continued to it instead (:func:`plane_depth_at`; the closer of the
+    two neighbours' planes), so that a slanted surface, whose matches step
+    by more than ``max_px`` from pixel to pixel, stays one segment.
+    Scale-free: ``i r`` does not change when the scene is scaled.
+
+    Args:
+        inv: ``(H, W)`` inverse depth (any unit).
+        rate: ``(H, W)`` pixels per unit of ``inv``.
+        valid: ``(H, W)`` bool, the pixels that may be in a segment.
+        max_px: the largest step within a segment, pixels.
+        max_size: the largest speckle, pixels.
+        normals: ``(H, W, 3)`` each pixel's plane normal (optional).
+        rays: ``(H, W, 3)`` ``K^-1 [u, v, 1]`` of each pixel, with ``normals``.
+
+    Returns:
+        ``(H, W)`` bool, the valid pixels of segments of at most ``max_size``.
+
+    Example:
+        >>> inv = torch.zeros(4, 6); inv[1:3, 1:3] = 5.0  # a 2x2 island
+        >>> small_segments(inv, torch.ones(4, 6), torch.ones(4, 6, dtype=torch.bool), 1.0, 4).int()
+        tensor([[0, 0, 0, 0, 0, 0],
+                [0, 1, 1, 0, 0, 0],
+                [0, 1, 1, 0, 0, 0],
+                [0, 0, 0, 0, 0, 0]], dtype=torch.int32)
+    """
+    H, W = inv.shape
+    index = torch.arange(H * W, device=inv.device).reshape(H, W)
+    edges = []
+    all_, head, tail = slice(None), slice(None, -1), slice(1, None)
+    for a, b in (((all_, head), (all_, tail)), ((head, all_), (tail, all_))):
+        if normals is None or rays is None:
+            diff = (inv[a] - inv[b]).abs()
+        else:
+            b_by_a = plane_depth_at(inv[a], normals[a], rays[a], rays[b])
+            a_by_b = plane_depth_at(inv[b], normals[b], rays[b], rays[a])
+            diff = torch.minimum((inv[b] - b_by_a).abs(), (inv[a] - a_by_b).abs())
+            diff = torch.where(diff.isfinite(), diff, torch.full_like(diff, math.inf))
+        step = diff * torch.maximum(rate[a], rate[b])
+        joined = valid[a] & valid[b] & (step <= max_px)
+        edges.append((index[a][joined], index[b][joined]))
+    label = _components(torch.cat([e[0] for e in edges]), torch.cat([e[1] for e in edges]), H * W)
+    size = torch.bincount(label, minlength=H * W)
+    return valid & (size[label] <= max_size).reshape(H, W)
+
+
+def _components(a: Tensor, b: Tensor, n: int) -> Tensor:
+    """``(n,)`` each node's connected component, as its smallest node, of the edges ``a - b``.
+
+    Vectorised union-find: every edge whose ends are in different trees hooks
+    the larger root under the smaller, then every node jumps to its root;
+    repeated until no edge joins two trees (a few dozen rounds on an image).
+    """
+    label = torch.arange(n, device=a.device)
+    while True:
+        la, lb = label[a], label[b]
+        differ = la != lb
+        if not bool(differ.any()):
+            return label
+        la, lb = la[differ], lb[differ]
+        label.scatter_reduce_(0, torch.maximum(la, lb), torch.minimum(la, lb), "amin")
+        while True:
+            jumped = label[label]
+            if torch.equal(jumped, label):
+                break
+            label = jumped
+
+
 def _fill_from_background(
     inv: Tensor,
     normal: Tensor,
@@ -1412,19 +1603,22 @@ def _fill_from_background(
         at_edge.reshape(-1)[todo[edge]] = True
     done = flat_keep.clone()
     done[todo[found]] = True
-    inv_out, normal_out = inv_out.reshape(H, W), normal_out.reshape(H, W, 3)
+    inv_out = inv_out.reshape(H, W)
     done = done.reshape(H, W)
-    while not bool(done.all()):
-        far = torch.where(done, inv_out, math.inf)
-        m, arg = F.max_pool2d(-far[None, None], 3, 1, 1, return_indices=True)
-        m, arg = -m[0, 0], arg[0, 0]
-        new = ~done & torch.isfinite(m)
-        inv_out = torch.where(new, m, inv_out)
-        normal_out = torch.where(
-            new[..., None], normal_out.reshape(-1, 3)[arg.reshape(-1)].reshape(H, W, 3), normal_out
-        )
-        done = done | new
-    return inv_out, normal_out, at_edge
+    if not bool(done.all()):
+        # Each pixel's normal comes from the pixel its depth came from: carry that
+        # pixel's index through the dilation, gather the normals once at the end.
+        origin = torch.arange(H * W, device=inv.device).reshape(H, W)
+        while not bool(done.all()):
+            far = torch.where(done, inv_out, math.inf)
+            m, arg = F.max_pool2d(-far[None, None], 3, 1, 1, return_indices=True)
+            m, arg = -m[0, 0], arg[0, 0]
+            new = ~done & torch.isfinite(m)
+            inv_out = torch.where(new, m, inv_out)
+            origin = torch.where(new, origin.reshape(-1)[arg], origin)
+            done = done | new
+        normal_out = normal_out[origin.reshape(-1)]
+    return inv_out, normal_out.reshape(H, W, 3), at_edge
 
 
 def _out_of_view(pix: Tensor, depth: Tensor, K: Tensor, rel: Tensor, H: int, W: int) -> Tensor:
