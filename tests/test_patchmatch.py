@@ -598,6 +598,43 @@ def _rectified_row(W: int):
     return K, poses
 
 
+def test_nearest_kept_on_line_against_a_walk():
+    """Along rows (a rectified pair) the pointer-jumping search is the plain walk exactly;
+    along a slanted line it finds a kept pixel within a pixel of the line, or none."""
+    from gdmvs.patchmatch import _nearest_kept_on_line
+
+    g = torch.Generator().manual_seed(0)
+    H, W = 16, 240
+    keep = torch.rand(H, W, generator=g) < 0.01  # sparse: most answers lie far away
+    keep[5] = False  # a row with none
+    todo = (~keep).reshape(-1).nonzero().squeeze(1)
+    pix = G.pixel_grid(H, W)[todo]
+    for sign in (1.0, -1.0):
+        d = torch.tensor([sign, 0.0]).expand(len(todo), 2)
+        got = _nearest_kept_on_line(pix, todo, d, keep)
+        u, v = pix[:, 0].long(), pix[:, 1].long()
+        want = torch.full_like(got, -1)
+        for i in range(len(todo)):  # the walk, in plain Python
+            x = int(u[i]) + int(sign)
+            while 0 <= x < W:
+                if keep[v[i], x]:
+                    want[i] = v[i] * W + x
+                    break
+                x += int(sign)
+        assert torch.equal(got, want)
+        assert bool((got[v == 5] == -1).all()) and float((got >= 0).float().mean()) > 0.5
+    # A slanted line: what it finds is kept, ahead of the pixel, and close to its line.
+    d = torch.tensor([0.96, 0.28]).expand(len(todo), 2)
+    got = _nearest_kept_on_line(pix, todo, d, keep)
+    hit = got >= 0
+    assert float(hit.float().mean()) > 0.2
+    q = torch.stack([got[hit] % W, got[hit] // W], -1).float() - pix[hit]
+    assert bool(keep.reshape(-1)[got[hit]].all())
+    assert bool(((q * d[hit]).sum(-1) > 0).all())
+    off_line = (q[:, 0] * d[0, 1] - q[:, 1] * d[0, 0]).abs()
+    assert float(off_line.max()) < 1.5
+
+
 def test_fill_takes_the_surface_behind_an_occluder():
     from gdmvs.patchmatch import _fill_from_background
 

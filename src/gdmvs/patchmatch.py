@@ -1527,7 +1527,8 @@ def _fill_from_background(
     of the sources' view (the left strip of a rectified left image), and its
     surface is the one that runs out of view there, whatever lies beyond it
     on the other side. Pixels with no kept pixel on the line within the image
-    take the farther of their 3x3 neighbours, repeatedly.
+    take the farther of their 3x3 neighbours, repeatedly. The search along
+    the line is :func:`_nearest_kept_on_line`.
 
     Args:
         inv: ``(H, W)`` inverse depth, in the unit of ``scale`` (the depth is
@@ -1556,33 +1557,12 @@ def _fill_from_background(
     d = e[:2] - pix * e[2]
     d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     flat_keep = keep.reshape(-1)
-    steps = torch.arange(1, _FILL_STEPS + 1, device=inv.device, dtype=inv.dtype)
     sides = []  # per direction: the nearest kept pixel's inverse depth (inf: none) and index
     for sign in (1.0, -1.0):
-        near = torch.full((len(todo),), math.inf, device=inv.device, dtype=inv.dtype)
-        src = torch.zeros(len(todo), dtype=torch.long, device=inv.device)
-        # March outwards _FILL_STEPS pixels at a time, in chunks of pixels (bounded
-        # memory), for the pixels still looking.
-        looking = torch.arange(len(todo), device=inv.device)
-        start = 0
-        while len(looking) and start < max(H, W):
-            still = []
-            for part in torch.split(looking, _FILL_CHUNK):
-                along = (start + steps)[None, :, None] * d[part, None]
-                q = (pix[part, None] + sign * along).round()  # (T, L, 2)
-                ok = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0)
-                ok &= q[..., 1] <= H - 1
-                idx = (q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)).long()
-                hit = ok & flat_keep[idx]
-                found = hit.any(1)
-                first = hit.float().argmax(1)
-                j = idx[torch.arange(len(part), device=inv.device), first][found]
-                near[part[found]], src[part[found]] = inv.reshape(-1)[j], j
-                # Stop where the line has left the image or a kept pixel was found.
-                still.append(part[~found & ok[:, -1]])
-            looking = torch.cat(still)
-            start += _FILL_STEPS
-        sides.append((near, src))
+        src = _nearest_kept_on_line(pix, todo, sign * d, keep)
+        found = src >= 0
+        near = torch.where(found, inv.reshape(-1)[src.clamp_min(0)], math.inf)
+        sides.append((near, src.clamp_min(0)))
     cand = torch.stack([near for near, _ in sides])  # (2, T)
     srcs = torch.stack([src for _, src in sides])
     # The farther neighbour; with the edge rule, the farther of those that run out of view.
@@ -1609,16 +1589,79 @@ def _fill_from_background(
         # Each pixel's normal comes from the pixel its depth came from: carry that
         # pixel's index through the dilation, gather the normals once at the end.
         origin = torch.arange(H * W, device=inv.device).reshape(H, W)
-        while not bool(done.all()):
-            far = torch.where(done, inv_out, math.inf)
+        # Within the box around the pixels left (and the ring of pixels beside
+        # them, all that a 3x3 neighbourhood reads): the same result, less work.
+        rows, cols = (~done).any(1).nonzero(), (~done).any(0).nonzero()
+        box = (
+            slice(max(int(rows.min()) - 1, 0), min(int(rows.max()) + 2, H)),
+            slice(max(int(cols.min()) - 1, 0), min(int(cols.max()) + 2, W)),
+        )
+        inv_box, done_box, origin_box = inv_out[box], done[box], origin[box]
+        while not bool(done_box.all()):
+            far = torch.where(done_box, inv_box, math.inf)
             m, arg = F.max_pool2d(-far[None, None], 3, 1, 1, return_indices=True)
             m, arg = -m[0, 0], arg[0, 0]
-            new = ~done & torch.isfinite(m)
-            inv_out = torch.where(new, m, inv_out)
-            origin = torch.where(new, origin.reshape(-1)[arg], origin)
-            done = done | new
+            new = ~done_box & torch.isfinite(m)
+            inv_box = torch.where(new, m, inv_box)
+            origin_box = torch.where(new, origin_box.reshape(-1)[arg], origin_box)
+            done_box = done_box | new
+        inv_out[box], origin[box] = inv_box, origin_box
         normal_out = normal_out[origin.reshape(-1)]
     return inv_out, normal_out.reshape(H, W, 3), at_edge
+
+
+def _nearest_kept_on_line(pix: Tensor, todo: Tensor, d: Tensor, keep: Tensor) -> Tensor:
+    """``(T,)`` flat index of the first kept pixel along each ray ``pix + k d``, -1 if none.
+
+    The first :data:`_FILL_STEPS` pixels of each ray are walked exactly
+    (``round(pix + k d)``, ``k = 1, 2, ...``). A ray that finds none there
+    continues from the pixel it reached, ``q = round(pix + _FILL_STEPS d)``,
+    with ``q``'s own answer: ``q``'s ray along its own line (the same line
+    to within half a pixel; exactly the same on the rows of a rectified
+    pair), found by pointer jumping (each unresolved pixel defers to the
+    pixel its own deferral points to), so the cost is ``_FILL_STEPS`` steps
+    per pixel and a few rounds over the image, not the distance walked.
+
+    Args:
+        pix: ``(T, 2)`` the rays' start pixels ``(u, v)``, integers.
+        todo: ``(T,)`` their flat indices ``v W + u``.
+        d: ``(T, 2)`` unit directions.
+        keep: ``(H, W)`` bool, the pixels to find.
+    """
+    H, W = keep.shape
+    flat_keep = keep.reshape(-1)
+    dev = pix.device
+    steps = torch.arange(1, _FILL_STEPS + 1, device=dev, dtype=pix.dtype)
+    first = torch.full((len(todo),), -1, dtype=torch.long, device=dev)
+    onward = torch.full((len(todo),), -1, dtype=torch.long, device=dev)
+    for part in torch.split(torch.arange(len(todo), device=dev), _FILL_CHUNK):
+        q = (pix[part, None] + steps[None, :, None] * d[part, None]).round()  # (P, L, 2)
+        ok = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
+        idx = (q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)).long()
+        hit = ok & flat_keep[idx]
+        found = hit.any(1)
+        at = hit.float().argmax(1)
+        first[part] = torch.where(found, idx.gather(1, at[:, None])[:, 0], -1)
+        # Not found, and the ray still in the image at its last step: go on from there.
+        onward[part] = torch.where(~found & ok[:, -1], idx[:, -1], -1)
+    # Over every pixel: its answer (itself if kept) and, where unknown, whom it defers to.
+    answer = torch.where(flat_keep, torch.arange(H * W, device=dev), -1)
+    answer[todo] = first
+    defer = torch.full((H * W,), -1, dtype=torch.long, device=dev)
+    defer[todo] = onward
+    # Pointer jumping; deferrals move along the line, but a ray that crosses the
+    # epipole may turn back, so the rounds are bounded (what is left finds none).
+    for _ in range(2 * max(H, W).bit_length() + 2):
+        open_ = (answer < 0) & (defer >= 0)
+        if not bool(open_.any()):
+            break
+        at = open_.nonzero().squeeze(1)
+        to = defer[at]
+        their_answer, their_defer = answer[to], defer[to]  # read before any write
+        known = their_answer >= 0
+        answer[at] = their_answer
+        defer[at] = torch.where(known, -1, their_defer)
+    return answer[todo]
 
 
 def _out_of_view(pix: Tensor, depth: Tensor, K: Tensor, rel: Tensor, H: int, W: int) -> Tensor:
