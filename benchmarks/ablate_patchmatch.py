@@ -4,11 +4,13 @@
     python benchmarks/ablate_patchmatch.py --scenes 50 --rows default no_prior
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
-defaults) and nothing else, but ``previous_default``: the two settings
-that were the default until the change that made today's
-(``outside_cost=2``, a source that does not see a plane costs more than any
-match, and ``prior_weight=0.5``; ``outside_cost_2`` and ``prior_0.5`` change
-one each). ``sparse_9x9`` is the window of two changes ago
+defaults) and nothing else, but ``previous_default``: the settings that
+were the default until the release that made today's (``outside_cost=2``,
+a source that does not see a plane costs more than any match;
+``prior_weight=0.5``; no speckle filter, ``speckle_size=0``;
+``sigma_color=0.2``; ``weak_match_cost=0.3``; ``outside_cost_2``,
+``prior_0.5``, ``no_speckles``, ``sigma_color_0.2`` and ``weak_match_0.3``
+change one each). ``sparse_9x9`` is the window of the release before
 (``window_radius=4, window_step=2``: 5 x 5 samples over 9 x 9 pixels;
 today's is the checkerboard of a 7 x 7 window, 25 samples, and
 ``dense_7x7`` all 49). ``network`` is the bundled network's own output,
@@ -56,7 +58,6 @@ ROWS: dict[str, dict[str, object]] = {
     "view_selection_top2": {"view_selection": "topk", "top_k": 2},
     "view_selection_mean": {"view_selection": "topk", "top_k": 64},
     "no_occlusion_fill": {"fill_occluded": False},
-    "no_weak_match_rule": {"weak_match_cost": 2.0},
     "one_level": {"iters": (3,)},
     "no_bilateral": {"sigma_color": 0.0},
     "dense_5x5": {"window_radius": 2, "window_pattern": "grid"},
@@ -69,7 +70,15 @@ ROWS: dict[str, dict[str, object]] = {
     "two_levels": {"iters": (2, 1)},
     "no_edge_fill": {"edge_fill": False},
     "no_speckles": {"speckle_size": 0},
-    "previous_default": {"outside_cost": 2.0, "prior_weight": 0.5},
+    "previous_default": {
+        "outside_cost": 2.0,
+        "prior_weight": 0.5,
+        "speckle_size": 0,
+        "sigma_color": 0.2,
+        "weak_match_cost": 0.3,
+    },
+    "sigma_color_0.2": {"sigma_color": 0.2},
+    "weak_match_0.3": {"weak_match_cost": 0.3},
     "outside_cost_2": {"outside_cost": 2.0},
     "prior_0.5": {"prior_weight": 0.5},
     "sparse_9x9": {"window_radius": 4, "window_step": 2},

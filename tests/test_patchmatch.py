@@ -691,8 +691,10 @@ def test_refinement_fills_the_strip_no_source_sees_from_the_surface():
     # From the nearest kept pixel of each row: most rows the plane's own depth, a few
     # a pixel at the view's edge that the search left off.
     assert float(err.median()) < 1e-3 and float((err < 0.1).float().mean()) > 0.9
-    # The previous rule kept the unchecked seed there.
-    old = patchmatch_refine(images, K, poses, seed, config=PatchMatchConfig(edge_fill=False))
+    # The previous rule kept the unchecked seed there (with the weak-match rule of
+    # its time, 0.3: 0.5 lets the refined match stand in this clean scene).
+    previous = PatchMatchConfig(edge_fill=False, weak_match_cost=0.3)
+    old = patchmatch_refine(images, K, poses, seed, config=previous)
     assert float((old.depth[strip] / gt[strip] - 1).abs().median()) > 0.4
 
 

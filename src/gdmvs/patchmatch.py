@@ -132,7 +132,8 @@ class PatchMatchConfig:
         occlusion_tol: relative depth margin of an occluder.
         weak_match_cost: a pixel whose seed no source sees (the seed's own
             occlusion estimate) keeps the seed unless the refined match there
-            costs less than this (NCC above 0.7); 2 or more turns it off.
+            costs less than this (0.3: NCC above 0.7); 2 or more, the default,
+            turns it off.
         use_network_seed: start from the network's depth (else from random
             planes on the visible segment: the ablation's "no seed").
         use_propagation: try the neighbours' planes (else perturbations and
@@ -171,7 +172,7 @@ class PatchMatchConfig:
     window_radius: int = 3
     window_step: int = 1
     window_pattern: str = "checkerboard"
-    sigma_color: float = 0.2
+    sigma_color: float = 0.1
     sigma_space: float = 4.0
     colour: bool = False
     view_selection: str = "weighted"
@@ -189,7 +190,7 @@ class PatchMatchConfig:
     fill_occluded: bool = True
     edge_fill: bool = True
     occlusion_tol: float = 0.02
-    weak_match_cost: float = 0.3
+    weak_match_cost: float = 2.0
     use_network_seed: bool = True
     use_propagation: bool = True
     geometric_weight: float = 0.3
@@ -1224,6 +1225,13 @@ def patchmatch_refine(
         normal = torch.where(keep_seed[..., None], G.depth_normals(depth, K[0]), normal)
         hidden = hidden | keep_seed
         speckle = speckle & ~keep_seed
+    # A filled pixel carries its neighbour's normal, which may face away from its
+    # own ray at a grazing angle: the same plane, turned to face the camera.
+    H, W = inv.shape
+    grid = G.pixel_grid(H, W, inv.dtype, inv.device)
+    rays = G.unproject(grid, torch.ones(H * W, dtype=inv.dtype, device=inv.device), K[0])
+    away = (normal * rays.reshape(H, W, 3)).sum(-1) > 0
+    normal = torch.where(away[..., None], -normal, normal)
     return PatchMatchResult(
         depth=scale / inv,
         normals=normal,
