@@ -115,10 +115,11 @@ class PatchMatchConfig:
         speckle_size: after the search, segments of at most this many pixels
             are removed and filled like the occluded pixels (OpenCV's speckle
             filter, which SGBM pipelines run, for any number of views); 0
-            turns it off. Two 4-neighbours are in one segment when their
-            matches differ by at most ``speckle_px`` pixels along the
-            epipolar line of the source where the match moves fastest
-            (:func:`small_segments`).
+            turns it off. Two 4-neighbours are in one segment when one's
+            plane, continued to the other, puts its match within
+            ``speckle_px`` pixels of the other's, along the epipolar line of
+            the source where the match moves fastest (:func:`small_segments`
+            with normals).
         speckle_px: see ``speckle_size``.
         fill_occluded: fill the pixels no source sees (by the final depth,
             :func:`occluded_in_all`) from the surface behind them.
@@ -1225,13 +1226,6 @@ def patchmatch_refine(
         normal = torch.where(keep_seed[..., None], G.depth_normals(depth, K[0]), normal)
         hidden = hidden | keep_seed
         speckle = speckle & ~keep_seed
-    # A filled pixel carries its neighbour's normal, which may face away from its
-    # own ray at a grazing angle: the same plane, turned to face the camera.
-    H, W = inv.shape
-    grid = G.pixel_grid(H, W, inv.dtype, inv.device)
-    rays = G.unproject(grid, torch.ones(H * W, dtype=inv.dtype, device=inv.device), K[0])
-    away = (normal * rays.reshape(H, W, 3)).sum(-1) > 0
-    normal = torch.where(away[..., None], -normal, normal)
     return PatchMatchResult(
         depth=scale / inv,
         normals=normal,
@@ -1482,8 +1476,8 @@ def small_segments(
         else:
             b_by_a = plane_depth_at(inv[a], normals[a], rays[a], rays[b])
             a_by_b = plane_depth_at(inv[b], normals[b], rays[b], rays[a])
+            # Not finite where a plane misses the other ray: never joined (NaN <= x is False).
             diff = torch.minimum((inv[b] - b_by_a).abs(), (inv[a] - a_by_b).abs())
-            diff = torch.where(diff.isfinite(), diff, torch.full_like(diff, math.inf))
         step = diff * torch.maximum(rate[a], rate[b])
         joined = valid[a] & valid[b] & (step <= max_px)
         edges.append((index[a][joined], index[b][joined]))
@@ -1536,7 +1530,8 @@ def _fill_from_background(
     surface is the one that runs out of view there, whatever lies beyond it
     on the other side. Pixels with no kept pixel on the line within the image
     take the farther of their 3x3 neighbours, repeatedly. The search along
-    the line is :func:`_nearest_kept_on_line`.
+    the line is :func:`_nearest_kept_on_line`. A filled pixel takes its
+    neighbour's normal, turned where needed to face its own ray.
 
     Args:
         inv: ``(H, W)`` inverse depth, in the unit of ``scale`` (the depth is
@@ -1615,6 +1610,13 @@ def _fill_from_background(
             done_box = done_box | new
         inv_out[box], origin[box] = inv_box, origin_box
         normal_out = normal_out[origin.reshape(-1)]
+    # A filled pixel carries its neighbour's normal, which may face away from its
+    # own ray at a grazing angle: the same plane, turned to face the camera.
+    normal_out = normal_out.reshape(-1, 3)
+    rays = G.unproject(pix, torch.ones(len(todo), dtype=inv.dtype, device=inv.device), K[0])
+    filled = normal_out[todo]
+    away = (filled * rays).sum(-1, keepdim=True) > 0
+    normal_out[todo] = torch.where(away, -filled, filled)
     return inv_out, normal_out.reshape(H, W, 3), at_edge
 
 
