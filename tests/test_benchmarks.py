@@ -258,3 +258,10 @@ def test_real_breakdown_groups_partition_the_known_pixels_and_score_the_truth_cl
     assert sum(r["share"] for r in rows.values()) == pytest.approx(1, abs=1e-3)
     # Depth 10% too far: the disparity shrinks by ~9% plus the offset, most pixels off by 2 px.
     assert real_breakdown.breakdown(1.1 * truth, pair, masks)["rest"]["bad2"] > 0.5
+
+
+def test_bench_fill_times_each_case():
+    out = _run("bench_fill.py", "--size", "40x64", "--rows", "0", "1", "40", "--repeats", "1")
+    assert out["benchmark"] == "fill" and out["size"] == "40x64"
+    assert set(out["seconds_by_kept_rows"]) == {"0", "1", "40"}
+    assert all(t >= 0 for t in out["seconds_by_kept_rows"].values())

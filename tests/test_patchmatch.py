@@ -247,7 +247,7 @@ def test_the_state_keeps_each_planes_source_costs():
     cfg = PatchMatchConfig(chunk_pixels=500)
     sc = _prepare(images, K, poses[1:], 1.1 * gt, torch.ones_like(gt), cfg)
     state = _State(sc, [(sc.prior_inv, torch.tensor([0.0, 0, -1]).expand(len(sc.order), 3))], cfg)
-    _iterate(state, 2, cfg, torch.Generator().manual_seed(0), coarsest=True)
+    _iterate(state, 2, cfg, torch.Generator().manual_seed(0), coarsest=True, finest=False)
     fresh = _source_costs(sc, slice(0, len(sc.order)), state.inv, state.normal)
     assert torch.allclose(state.per_source, fresh, rtol=0, atol=1e-5)
 
@@ -607,22 +607,32 @@ def test_nearest_kept_on_line_against_a_walk():
     H, W = 16, 240
     keep = torch.rand(H, W, generator=g) < 0.01  # sparse: most answers lie far away
     keep[5] = False  # a row with none
+    # Kept pixels only at the two ends: the middle columns have none within the
+    # 32 pixels the search walks before it jumps (it skips the walk there).
+    cols = torch.arange(W)
+    ends = (torch.rand(H, W, generator=g) < 0.05) & ((cols < 4) | (cols >= 200))
+    for mask in (keep, ends):
+        todo = (~mask).reshape(-1).nonzero().squeeze(1)
+        pix = G.pixel_grid(H, W)[todo]
+        for sign in (1.0, -1.0):
+            d = torch.tensor([sign, 0.0]).expand(len(todo), 2)
+            got = _nearest_kept_on_line(pix, todo, d, mask)
+            u, v = pix[:, 0].long(), pix[:, 1].long()
+            want = torch.full_like(got, -1)
+            for i in range(len(todo)):  # the walk, in plain Python
+                x = int(u[i]) + int(sign)
+                while 0 <= x < W:
+                    if mask[v[i], x]:
+                        want[i] = v[i] * W + x
+                        break
+                    x += int(sign)
+            assert torch.equal(got, want)
+            assert float((got >= 0).float().mean()) > 0.2
     todo = (~keep).reshape(-1).nonzero().squeeze(1)
     pix = G.pixel_grid(H, W)[todo]
-    for sign in (1.0, -1.0):
-        d = torch.tensor([sign, 0.0]).expand(len(todo), 2)
-        got = _nearest_kept_on_line(pix, todo, d, keep)
-        u, v = pix[:, 0].long(), pix[:, 1].long()
-        want = torch.full_like(got, -1)
-        for i in range(len(todo)):  # the walk, in plain Python
-            x = int(u[i]) + int(sign)
-            while 0 <= x < W:
-                if keep[v[i], x]:
-                    want[i] = v[i] * W + x
-                    break
-                x += int(sign)
-        assert torch.equal(got, want)
-        assert bool((got[v == 5] == -1).all()) and float((got >= 0).float().mean()) > 0.5
+    v = pix[:, 1].long()
+    got = _nearest_kept_on_line(pix, todo, torch.tensor([1.0, 0.0]).expand(len(todo), 2), keep)
+    assert bool((got[v == 5] == -1).all())
     # A slanted line: what it finds is kept, ahead of the pixel, and close to its line.
     d = torch.tensor([0.96, 0.28]).expand(len(todo), 2)
     got = _nearest_kept_on_line(pix, todo, d, keep)
@@ -633,6 +643,56 @@ def test_nearest_kept_on_line_against_a_walk():
     assert bool(((q * d[hit]).sum(-1) > 0).all())
     off_line = (q[:, 0] * d[0, 1] - q[:, 1] * d[0, 0]).abs()
     assert float(off_line.max()) < 1.5
+
+
+def test_fill_by_blocks_against_brute_force():
+    """Each pixel to fill takes the farthest done pixel of the smallest aligned block with one."""
+    from gdmvs.patchmatch import _fill_by_blocks
+
+    g = torch.Generator().manual_seed(3)
+    for H, W, rate in ((13, 21, 0.02), (32, 32, 0.002), (5, 40, 0.05)):
+        inv = torch.rand(H, W, generator=g) + 0.1
+        done = torch.rand(H, W, generator=g) < rate
+        done[H - 1, W - 1] = True  # at least one
+        origin = torch.arange(H * W).reshape(H, W)
+        got, got_origin = _fill_by_blocks(inv, done, origin)
+        for v in range(H):
+            for u in range(W):
+                if done[v, u]:
+                    assert got[v, u] == inv[v, u] and got_origin[v, u] == origin[v, u]
+                    continue
+                size = 2
+                while True:  # the blocks of the pyramid: aligned, doubling
+                    v0, u0 = v // size * size, u // size * size
+                    block = (slice(v0, v0 + size), slice(u0, u0 + size))
+                    if bool(done[block].any()):
+                        far = torch.where(done[block], inv[block], torch.inf)
+                        k = int(far.argmin())
+                        vv, uu = v0 + k // far.shape[1], u0 + k % far.shape[1]
+                        assert got[v, u] == inv[vv, uu] and got_origin[v, u] == vv * W + uu
+                        break
+                    size *= 2
+
+
+def test_fill_of_pixels_far_from_any_kept_one():
+    """Rows with no kept pixel: every pixel is filled, from a kept pixel, with its normal."""
+    from gdmvs.patchmatch import _fill_from_background
+
+    H, W = 64, 48
+    K, poses = _rectified_row(W)
+    inv = torch.full((H, W), 0.7)
+    inv[2, 3], inv[60, 40] = 0.5, 0.25  # the two pixels kept: 58 rows apart
+    keep = torch.zeros(H, W, dtype=torch.bool)
+    keep[2, 3] = keep[60, 40] = True
+    normal = torch.zeros(H, W, 3)
+    normal[..., 2] = -1.0
+    normal[2, 3] = torch.tensor([0.6, 0.0, -0.8])
+    filled, normals, _ = _fill_from_background(inv, normal, keep, K, poses)
+    assert bool(((filled == 0.5) | (filled == 0.25)).all())
+    assert bool((filled[2] == 0.5).all()) and bool((filled[60] == 0.25).all())  # their own rows
+    from_first = filled == 0.5
+    assert torch.equal(normals[from_first], normal[2, 3].expand(int(from_first.sum()), 3))
+    assert bool((normals[~from_first] == torch.tensor([0.0, 0.0, -1.0])).all())
 
 
 def test_fill_takes_the_surface_behind_an_occluder():
@@ -776,3 +836,28 @@ def test_estimate_depth_refined_result(tiny_eval_net):
         estimate_depth(
             images[0], images[1:], K, poses, model=tiny_eval_net, patchmatch={"iters": 1}
         )
+
+
+def test_perturb_normal_finest_leaves_the_finest_levels_normals_alone(monkeypatch):
+    import gdmvs.patchmatch as pm
+
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=48, W=64)
+    sizes: list[int] = []
+    real = pm._perturb_normals
+
+    def spy(normal, angle, gen):
+        sizes.append(len(normal))
+        return real(normal, angle, gen)
+
+    monkeypatch.setattr(pm, "_perturb_normals", spy)
+    half_fine, half_coarse = 48 * 64 // 2, 24 * 32 // 2
+    for finest, want in ((True, {half_coarse, half_fine}), (False, {half_coarse})):
+        sizes.clear()
+        cfg = PatchMatchConfig(iters=(1, 1), perturb_normal_finest=finest)
+        patchmatch_refine(images, K, poses, 1.1 * gt, config=cfg)
+        assert set(sizes) == want
+    sizes.clear()  # a single level is the coarsest too: perturbed
+    patchmatch_refine(
+        images, K, poses, 1.1 * gt, config=PatchMatchConfig(iters=(1,), perturb_normal_finest=False)
+    )
+    assert set(sizes) == {half_fine}

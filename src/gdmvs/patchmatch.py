@@ -59,6 +59,8 @@ _MIN_FACING = 0.1
 _UNSEEN_COST = 2.0
 # The background fill marches this many pixels per pass, for this many pixels at once.
 _FILL_STEPS, _FILL_CHUNK = 32, 1 << 16
+# Its last resort dilates 3x3 at most this many times, then fills by pyramid blocks.
+_FILL_DILATIONS = 8
 # The smallest side a pyramid level may have.
 _MIN_LEVEL_SIZE = 16
 # The most window samples scored at once (PatchMatchConfig.chunk): 65536 pixels
@@ -103,6 +105,8 @@ class PatchMatchConfig:
             line of the source where the match moves fastest; halves every
             iteration of a level.
         perturb_normal: first normal perturbation, radians; halves likewise.
+        perturb_normal_finest: perturb the normals at the finest level too
+            (when there are several levels; a single level always does).
         random_per_iter: random planes drawn on the visible epipolar segment
             per pixel and iteration, at the coarsest level.
         min_texture: reference windows whose intensity standard deviation is
@@ -183,6 +187,7 @@ class PatchMatchConfig:
     prior_scale: float = 0.1
     perturb_px: float = 2.0
     perturb_normal: float = 0.3
+    perturb_normal_finest: bool = True
     random_per_iter: int = 1
     min_texture: float = 2e-3
     outside_cost: float = 0.5
@@ -1063,9 +1068,19 @@ def _propagation_sources(state: _State, px: slice, best: int) -> list[Tensor]:
 
 
 def _iterate(
-    state: _State, iters: int, cfg: PatchMatchConfig, gen: torch.Generator, coarsest: bool
+    state: _State,
+    iters: int,
+    cfg: PatchMatchConfig,
+    gen: torch.Generator,
+    coarsest: bool,
+    finest: bool,
 ) -> None:
-    """Red-black PatchMatch: propagation, then perturbations and random planes, per half."""
+    """Red-black PatchMatch: propagation, then perturbations and random planes, per half.
+
+    The random planes are drawn at the coarsest level only; the normals are
+    perturbed at every level but the finest of several, there only with
+    ``cfg.perturb_normal_finest``.
+    """
     randoms = cfg.random_per_iter if coarsest else 0
     sc = state.sc
     N = len(sc.order)
@@ -1086,7 +1101,7 @@ def _iterate(
                 rate = _px_per_inverse_depth(sc, px, state.inv[px], cfg.chunk)
                 shift = (2 * _uniform(P, gen, dev) - 1) * radius_px / rate
                 state.offer(px, state.inv[px] + shift, state.normal[px])
-            if angle > 0:
+            if angle > 0 and (cfg.perturb_normal_finest or coarsest or not finest):
                 state.offer(px, state.inv[px], _perturb_normals(state.normal[px], angle, gen))
             for _ in range(randoms):
                 state.offer(px, *_random_planes(sc, gen, px))
@@ -1183,7 +1198,7 @@ def patchmatch_refine(
         else:
             seeds = [_random_planes(sc, gen)]
         state = _State(sc, seeds, cfg)
-        _iterate(state, iters, cfg, gen, coarsest)
+        _iterate(state, iters, cfg, gen, coarsest, finest)
         if finest and cfg.subpixel_px > 0:
             _subpixel(state, cfg)
     assert state is not None
@@ -1529,7 +1544,10 @@ def _fill_from_background(
     of the sources' view (the left strip of a rectified left image), and its
     surface is the one that runs out of view there, whatever lies beyond it
     on the other side. Pixels with no kept pixel on the line within the image
-    take the farther of their 3x3 neighbours, repeatedly. The search along
+    take the farther of their 3x3 neighbours, repeatedly (up to
+    :data:`_FILL_DILATIONS` times; any still left take the farthest pixel
+    of the smallest pyramid block that has one, :func:`_fill_by_blocks`, so
+    the cost never grows with their distance to a kept pixel). The search along
     the line is :func:`_nearest_kept_on_line`. A filled pixel takes its
     neighbour's normal, turned where needed to face its own ray.
 
@@ -1600,7 +1618,9 @@ def _fill_from_background(
             slice(max(int(cols.min()) - 1, 0), min(int(cols.max()) + 2, W)),
         )
         inv_box, done_box, origin_box = inv_out[box], done[box], origin[box]
-        while not bool(done_box.all()):
+        for _ in range(_FILL_DILATIONS):
+            if bool(done_box.all()):
+                break
             far = torch.where(done_box, inv_box, math.inf)
             m, arg = F.max_pool2d(-far[None, None], 3, 1, 1, return_indices=True)
             m, arg = -m[0, 0], arg[0, 0]
@@ -1608,6 +1628,8 @@ def _fill_from_background(
             inv_box = torch.where(new, m, inv_box)
             origin_box = torch.where(new, origin_box.reshape(-1)[arg], origin_box)
             done_box = done_box | new
+        if not bool(done_box.all()):
+            inv_box, origin_box = _fill_by_blocks(inv_box, done_box, origin_box)
         inv_out[box], origin[box] = inv_box, origin_box
         normal_out = normal_out[origin.reshape(-1)]
     # A filled pixel carries its neighbour's normal, which may face away from its
@@ -1618,6 +1640,52 @@ def _fill_from_background(
     away = (filled * rays).sum(-1, keepdim=True) > 0
     normal_out[todo] = torch.where(away, -filled, filled)
     return inv_out, normal_out.reshape(H, W, 3), at_edge
+
+
+def _fill_by_blocks(inv: Tensor, done: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:
+    """Fill every pixel not ``done`` from the farthest done pixel of the smallest block holding one.
+
+    The blocks are those of a pyramid (2 x 2, 4 x 4, ... pixels, aligned
+    to the top-left corner): each level keeps the farthest done pixel of
+    each 2 x 2 block of the level below, and a pixel takes the value of the
+    finest block above it that has one. So the work is a geometric series
+    over the pixels, however far the pixels to fill are from a done one
+    (a 3 x 3 dilation repeated takes one round per pixel of that distance).
+
+    Args:
+        inv: ``(H, W)`` inverse depth, read where ``done``.
+        done: ``(H, W)`` bool, at least one True.
+        origin: ``(H, W)`` int64, the flat index each done pixel's value came
+            from (carried to the pixels filled from it).
+
+    Returns:
+        ``(inv, origin)``, every pixel filled.
+
+    Example:
+        >>> inv = torch.tensor([[0.5, 0.0, 0.0], [0.0, 0.0, 0.25]])
+        >>> done = inv > 0
+        >>> out, org = _fill_by_blocks(inv, done, torch.arange(6).reshape(2, 3))
+        >>> out.tolist(), org.tolist()
+        ([[0.5, 0.5, 0.25], [0.5, 0.5, 0.25]], [[0, 0, 5], [0, 0, 5]])
+    """
+    H, W = inv.shape
+    if bool(done.all()) or H * W == 1:
+        return inv, origin
+    far = torch.where(done, inv, math.inf)
+    # Odd sizes: an inf row or column (never the farthest of a block with a done pixel).
+    pad = F.pad(-far[None, None], (0, W % 2, 0, H % 2), value=-math.inf)
+    m, arg = F.max_pool2d(pad, 2, 2, return_indices=True)
+    m, arg = -m[0, 0], arg[0, 0]
+    Wp = W + W % 2
+    flat = (arg // Wp) * W + arg % Wp  # index into the unpadded (H, W) map
+    coarse_done = torch.isfinite(m)
+    coarse_origin = origin.reshape(-1)[flat.clamp_max(H * W - 1)]
+    coarse_inv, coarse_origin = _fill_by_blocks(
+        torch.where(coarse_done, m, torch.zeros_like(m)), coarse_done, coarse_origin
+    )
+    up = coarse_inv.repeat_interleave(2, 0).repeat_interleave(2, 1)[:H, :W]
+    up_origin = coarse_origin.repeat_interleave(2, 0).repeat_interleave(2, 1)[:H, :W]
+    return torch.where(done, inv, up), torch.where(done, origin, up_origin)
 
 
 def _nearest_kept_on_line(pix: Tensor, todo: Tensor, d: Tensor, keep: Tensor) -> Tensor:
@@ -1643,8 +1711,16 @@ def _nearest_kept_on_line(pix: Tensor, todo: Tensor, d: Tensor, keep: Tensor) ->
     dev = pix.device
     steps = torch.arange(1, _FILL_STEPS + 1, device=dev, dtype=pix.dtype)
     first = torch.full((len(todo),), -1, dtype=torch.long, device=dev)
-    onward = torch.full((len(todo),), -1, dtype=torch.long, device=dev)
-    for part in torch.split(torch.arange(len(todo), device=dev), _FILL_CHUNK):
+    # A ray with no kept pixel within _FILL_STEPS pixels (in x and in y) of its
+    # start finds none on its walk: it goes on from its last step without the
+    # walk (the same answer; the walk is most of the work when few are kept).
+    L = _FILL_STEPS
+    walk = (_box_sums(keep, L) > 0).reshape(-1)[todo]
+    q = (pix + L * d).round()
+    ok = (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
+    idx = (q[:, 1].clamp(0, H - 1) * W + q[:, 0].clamp(0, W - 1)).long()
+    onward = torch.where(ok, idx, -1)
+    for part in torch.split(walk.nonzero().squeeze(1), _FILL_CHUNK):
         q = (pix[part, None] + steps[None, :, None] * d[part, None]).round()  # (P, L, 2)
         ok = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
         idx = (q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)).long()
@@ -1672,6 +1748,27 @@ def _nearest_kept_on_line(pix: Tensor, todo: Tensor, d: Tensor, keep: Tensor) ->
         answer[at] = their_answer
         defer[at] = torch.where(known, -1, their_defer)
     return answer[todo]
+
+
+def _box_sums(mask: Tensor, r: int) -> Tensor:
+    """``(H, W)`` int: how many pixels of ``mask`` lie within ``r`` pixels in x and in y.
+
+    Two running sums (a summed-area table), so the cost does not grow with ``r``.
+
+    Example:
+        >>> m = torch.zeros(3, 5, dtype=torch.bool)
+        >>> m[0, 0] = True
+        >>> _box_sums(m, 1).tolist()
+        [[1, 1, 0, 0, 0], [1, 1, 0, 0, 0], [0, 0, 0, 0, 0]]
+    """
+    x = mask.to(torch.int32)
+    for dim in (0, 1):
+        n = x.shape[dim]
+        c = F.pad(x.cumsum(dim, dtype=torch.int32), (1, 0) if dim == 1 else (0, 0, 1, 0))
+        hi = torch.arange(n, device=x.device).add(r + 1).clamp_max(n)
+        lo = torch.arange(n, device=x.device).sub(r).clamp_min(0)
+        x = c.index_select(dim, hi) - c.index_select(dim, lo)
+    return x
 
 
 def _out_of_view(pix: Tensor, depth: Tensor, K: Tensor, rel: Tensor, H: int, W: int) -> Tensor:
