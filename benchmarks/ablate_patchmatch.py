@@ -5,15 +5,23 @@
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
 defaults) and nothing else, but ``previous_default``: the settings that
-were the default until the release that made today's (``outside_cost=2``,
-a source that does not see a plane costs more than any match;
-``prior_weight=0.5``; no speckle filter, ``speckle_size=0``;
-``sigma_color=0.2``; ``weak_match_cost=0.3``; ``outside_cost_2``,
-``prior_0.5``, ``no_speckles``, ``sigma_color_0.2`` and ``weak_match_0.3``
-change one each). ``sparse_9x9`` is the window of the release before
+were the default until the release that made today's (one iteration at
+full resolution, ``iters=(2, 2, 1)``, with the normals perturbed there,
+``perturb_normal_finest=True``; ``one_fine_iter`` and
+``perturb_normal_finest`` change one each), and ``two_stops_ago``, the
+defaults of the release before that (also ``outside_cost=2``, a source
+that does not see a plane costs more than any match; ``prior_weight=0.5``;
+no speckle filter, ``speckle_size=0``; ``sigma_color=0.2``;
+``weak_match_cost=0.3``; ``outside_cost_2``, ``prior_0.5``,
+``no_speckles``, ``sigma_color_0.2`` and ``weak_match_0.3`` change one
+each from today's). ``two_levels`` drops the quarter-resolution level,
+``one_level`` runs four iterations at full resolution only.
+``sparse_9x9`` is the window of three releases ago
 (``window_radius=4, window_step=2``: 5 x 5 samples over 9 x 9 pixels;
 today's is the checkerboard of a 7 x 7 window, 25 samples, and
-``dense_7x7`` all 49). ``network`` is the bundled network's own output,
+``dense_7x7`` all 49). ``seed_1`` and ``seed_2`` draw other random
+planes and perturbations: the spread of the default row's figures.
+``network`` is the bundled network's own output,
 the seed every other row refines. ``geometric`` adds the scene's second,
 geometric-consistency pass (``geometric_consistency_pass``) to the default
 row: every view of the scene is refined first (each as the reference, the
@@ -58,7 +66,7 @@ ROWS: dict[str, dict[str, object]] = {
     "view_selection_top2": {"view_selection": "topk", "top_k": 2},
     "view_selection_mean": {"view_selection": "topk", "top_k": 64},
     "no_occlusion_fill": {"fill_occluded": False},
-    "one_level": {"iters": (3,)},
+    "one_level": {"iters": (4,)},
     "no_bilateral": {"sigma_color": 0.0},
     "dense_5x5": {"window_radius": 2, "window_pattern": "grid"},
     "dense_7x7": {"window_pattern": "grid"},
@@ -67,10 +75,15 @@ ROWS: dict[str, dict[str, object]] = {
     "subpixel_0.25": {"subpixel_px": 0.25},
     "propagate_all8": {"propagate_best": 8},
     "propagate_best4": {"propagate_best": 4},
-    "two_levels": {"iters": (2, 1)},
+    "two_levels": {"iters": (2, 2)},
     "no_edge_fill": {"edge_fill": False},
     "no_speckles": {"speckle_size": 0},
-    "previous_default": {
+    "previous_default": {"iters": (2, 2, 1), "perturb_normal_finest": True},
+    "one_fine_iter": {"iters": (2, 2, 1)},
+    "perturb_normal_finest": {"perturb_normal_finest": True},
+    "two_stops_ago": {
+        "iters": (2, 2, 1),
+        "perturb_normal_finest": True,
         "outside_cost": 2.0,
         "prior_weight": 0.5,
         "speckle_size": 0,
@@ -82,6 +95,8 @@ ROWS: dict[str, dict[str, object]] = {
     "outside_cost_2": {"outside_cost": 2.0},
     "prior_0.5": {"prior_weight": 0.5},
     "sparse_9x9": {"window_radius": 4, "window_step": 2},
+    "seed_1": {"seed": 1},
+    "seed_2": {"seed": 2},
     "geometric": {},
     "pass2_only": {"geometric_weight": 0.0},
 }

@@ -760,8 +760,8 @@ def test_refinement_fills_the_strip_no_source_sees_from_the_surface():
 
 def test_small_images_run_the_coarse_levels_they_are_too_small_for_at_their_coarsest():
     images, K, poses, gt = plane_scene((0.0, 0.0, -1.0), -2.0, H=40, W=48, views=2)
-    res = patchmatch_refine(images, K, poses, gt * 1.1)  # default (2, 2, 1): no 10x12 level
-    same = patchmatch_refine(images, K, poses, gt * 1.1, config=PatchMatchConfig(iters=(4, 1)))
+    res = patchmatch_refine(images, K, poses, gt * 1.1)  # default (2, 2, 2): no 10x12 level
+    same = patchmatch_refine(images, K, poses, gt * 1.1, config=PatchMatchConfig(iters=(4, 2)))
     assert torch.equal(res.depth, same.depth)
 
 

@@ -75,8 +75,9 @@ class PatchMatchConfig:
     Attributes:
         iters: red-black iterations (each updates every pixel once) per level
             of a pyramid, from the coarsest to the input's resolution; each
-            level halves the resolution of the next. ``(2, 2, 1)``: two at a
-            quarter of the resolution, two at half, then one at full.
+            level halves the resolution of the next. ``(2, 2, 2)``: two at a
+            quarter of the resolution, two at half, then two at full
+            (``(2, 2, 1)`` until this release).
         window_radius: half-size of the matching window, pixels.
         window_step: distance between window samples along the rows and
             columns (2: every other pixel, so radius 4 gives 5 x 5 samples
@@ -107,6 +108,9 @@ class PatchMatchConfig:
         perturb_normal: first normal perturbation, radians; halves likewise.
         perturb_normal_finest: perturb the normals at the finest level too
             (when there are several levels; a single level always does).
+            Off by default: the coarser levels have found the normals, and
+            the finest level's time goes to its second iteration instead
+            (on until this release).
         random_per_iter: random planes drawn on the visible epipolar segment
             per pixel and iteration, at the coarsest level.
         min_texture: reference windows whose intensity standard deviation is
@@ -166,14 +170,14 @@ class PatchMatchConfig:
     Example:
         >>> cfg = PatchMatchConfig()
         >>> cfg.window_samples, cfg.iters
-        (25, (2, 2, 1))
+        (25, (2, 2, 2))
         >>> PatchMatchConfig(top_k=0)
         Traceback (most recent call last):
         ...
         gdmvs.errors.InputError: PatchMatchConfig.top_k: expected an int >= 1, got 0
     """
 
-    iters: tuple[int, ...] = (2, 2, 1)
+    iters: tuple[int, ...] = (2, 2, 2)
     window_radius: int = 3
     window_step: int = 1
     window_pattern: str = "checkerboard"
@@ -187,7 +191,7 @@ class PatchMatchConfig:
     prior_scale: float = 0.1
     perturb_px: float = 2.0
     perturb_normal: float = 0.3
-    perturb_normal_finest: bool = True
+    perturb_normal_finest: bool = False
     random_per_iter: int = 1
     min_texture: float = 2e-3
     outside_cost: float = 0.5
@@ -392,8 +396,8 @@ class _Scene(NamedTuple):
     epipole: Tensor  # (S, 3) K_s t_s, grid units
     px_per_grid: Tensor  # (2,) ((W - 1) / 2, (H - 1) / 2)
     sources: Tensor  # (S, C, H, W) grey (C = 1) or colour source images
-    inv_lo: Tensor  # (N,) smallest inverse depth seen by some source
-    inv_hi: Tensor  # (N,) largest
+    inv_lo: Tensor | None  # (N,) smallest inverse depth seen by some source (None: not needed)
+    inv_hi: Tensor | None  # (N,) largest
     prior_inv: Tensor  # (N,) the network's inverse depth
     prior_conf: Tensor  # (N,) the network's confidence
     geo: _Geometric | None  # the sources' depth maps, for the geometric-consistency term
@@ -570,7 +574,13 @@ def _prepare(
     prior_conf: Tensor,
     cfg: PatchMatchConfig,
     src_depth: Tensor | None = None,
+    segments: bool = True,
 ) -> _Scene:
+    """One pyramid level's :class:`_Scene`.
+
+    ``segments``: find each pixel's visible inverse-depth segment (only the
+    random planes read it, so only the coarsest level needs it).
+    """
     H, W = images.shape[-2:]
     dev = images.device
     grey = _grey(images, cfg.colour)
@@ -592,12 +602,14 @@ def _prepare(
     )
     M = to_grid @ K[1:] @ src_T_ref[:, :3, :3] @ K_inv  # (S, 3, 3)
     # In chunks of pixels: the lines are a dozen (S, N, 3) tensors at once.
-    segments = [
-        _visible_inverse_depth(part, K, src_T_ref, H, W)
-        for part in torch.split(pix, cfg.chunk_pixels)
-    ]
-    inv_lo = torch.cat([lo for lo, _ in segments])
-    inv_hi = torch.cat([hi for _, hi in segments])
+    inv_lo = inv_hi = None
+    if segments:
+        parts = [
+            _visible_inverse_depth(part, K, src_T_ref, H, W)
+            for part in torch.split(pix, cfg.chunk_pixels)
+        ]
+        inv_lo = torch.cat([lo for lo, _ in parts])
+        inv_hi = torch.cat([hi for _, hi in parts])
     return _Scene(
         size=(H, W),
         order=order,
@@ -838,6 +850,7 @@ def _random_planes(
     Where no source sees the ray (an empty segment) the network's depth is
     taken instead, so the plane is always usable.
     """
+    assert sc.inv_lo is not None and sc.inv_hi is not None, "a level without segments"
     lo, hi = sc.inv_lo[px], sc.inv_hi[px]
     inv = lo + _uniform(len(lo), gen, lo.device) * (hi - lo)
     inv = torch.where(hi > 0, inv, sc.prior_inv[px])
@@ -1186,8 +1199,8 @@ def patchmatch_refine(
     for (imgs, K_l, seed_l, conf_l), iters in zip(levels, level_iters, strict=True):
         finest = imgs.shape[-2:] == images.shape[-2:]
         geo = source_depths / scale if source_depths is not None and finest else None
-        sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg, geo)
         coarsest = state is None
+        sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg, geo, segments=coarsest)
         # The coarsest level starts from the network's planes, each finer one from
         # the level above (the network stays in the prior).
         if state is not None:
@@ -1308,7 +1321,7 @@ def plane_costs(
     H, W = depth.shape
     check_shape(normals, "normals", (H, W, 3))
     _, scale, src_T_ref = _scene_frame(poses)
-    sc = _prepare(images, K, src_T_ref, depth / scale, ones, cfg)
+    sc = _prepare(images, K, src_T_ref, depth / scale, ones, cfg, segments=False)
     inv = (scale / depth).reshape(-1)[sc.order]
     n = normals.to(depth).reshape(-1, 3)[sc.order]
     out = torch.empty(len(src_T_ref), H * W, device=depth.device)
