@@ -63,9 +63,9 @@ _FILL_STEPS, _FILL_CHUNK = 32, 1 << 16
 _FILL_DILATIONS = 8
 # The smallest side a pyramid level may have.
 _MIN_LEVEL_SIZE = 16
-# The most window samples scored at once (PatchMatchConfig.chunk): 65536 pixels
-# of the default 25-sample window, 33436 of a 49-sample one.
-_CHUNK_SAMPLES = 25 << 16
+# The most window samples scored at once (PatchMatchConfig.chunk): 32768 pixels
+# of the default 25-sample window, 16718 of a 49-sample one.
+_CHUNK_SAMPLES = 25 << 15
 
 
 @dataclass(frozen=True)
@@ -294,13 +294,14 @@ class PatchMatchConfig:
         """Pixels whose planes are scored at once: ``chunk_pixels``, fewer for large windows.
 
         A chunk's ``(pixels, samples)`` arrays are capped at :data:`_CHUNK_SAMPLES`
-        (65536 pixels of a 25-sample window): larger ones outgrow the CPU's
-        cache (a 49-sample window scored 65536 pixels at a time took 1.2x
-        as long as 32768 at a time, docs/performance.md).
+        (32768 pixels of a 25-sample window): larger ones outgrow the CPU's
+        cache (on a 32 MB L3, the real pair's refinement took 2.20 s with
+        65536 pixels of 25 samples at a time, 1.38 s with 32768; with 49
+        samples 2.90 s at 33436 and 1.93 s at 16718; docs/performance.md).
 
         Example:
             >>> PatchMatchConfig().chunk, PatchMatchConfig(window_pattern="grid").chunk
-            (65536, 33436)
+            (32768, 16718)
         """
         return max(1, min(self.chunk_pixels, _CHUNK_SAMPLES // self.window_samples))
 
