@@ -1728,22 +1728,18 @@ def _nearest_kept_on_line(pix: Tensor, todo: Tensor, d: Tensor, keep: Tensor) ->
     # A ray with no kept pixel within _FILL_STEPS pixels (in x and in y) of its
     # start finds none on its walk: it goes on from its last step without the
     # walk (the same answer; the walk is most of the work when few are kept).
-    L = _FILL_STEPS
-    walk = (_box_sums(keep, L) > 0).reshape(-1)[todo]
-    q = (pix + L * d).round()
-    ok = (q[:, 0] >= 0) & (q[:, 0] <= W - 1) & (q[:, 1] >= 0) & (q[:, 1] <= H - 1)
-    idx = (q[:, 1].clamp(0, H - 1) * W + q[:, 0].clamp(0, W - 1)).long()
+    walk = (_box_sums(keep, _FILL_STEPS) > 0).reshape(-1)[todo]
+    # Every ray not found on its walk goes on from its last step, if that is in the image.
+    ok, idx = _in_image((pix + steps[-1] * d).round(), H, W)
     onward = torch.where(ok, idx, -1)
     for part in torch.split(walk.nonzero().squeeze(1), _FILL_CHUNK):
         q = (pix[part, None] + steps[None, :, None] * d[part, None]).round()  # (P, L, 2)
-        ok = (q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1)
-        idx = (q[..., 1].clamp(0, H - 1) * W + q[..., 0].clamp(0, W - 1)).long()
+        ok, idx = _in_image(q, H, W)
         hit = ok & flat_keep[idx]
         found = hit.any(1)
         at = hit.float().argmax(1)
         first[part] = torch.where(found, idx.gather(1, at[:, None])[:, 0], -1)
-        # Not found, and the ray still in the image at its last step: go on from there.
-        onward[part] = torch.where(~found & ok[:, -1], idx[:, -1], -1)
+        onward[part] = torch.where(found, -1, onward[part])
     # Over every pixel: its answer (itself if kept) and, where unknown, whom it defers to.
     answer = torch.where(flat_keep, torch.arange(H * W, device=dev), -1)
     answer[todo] = first
@@ -1762,6 +1758,17 @@ def _nearest_kept_on_line(pix: Tensor, todo: Tensor, d: Tensor, keep: Tensor) ->
         answer[at] = their_answer
         defer[at] = torch.where(known, -1, their_defer)
     return answer[todo]
+
+
+def _in_image(q: Tensor, H: int, W: int) -> tuple[Tensor, Tensor]:
+    """Rounded pixel positions ``(..., 2)`` ``(u, v)`` -> ``(inside (...), flat index (...))``.
+
+    The flat index ``v W + u`` is of the position clamped into the image, so
+    that it can always be read; ``inside`` says whether it needed no clamp.
+    """
+    u, v = q[..., 0], q[..., 1]
+    inside = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+    return inside, (v.clamp(0, H - 1) * W + u.clamp(0, W - 1)).long()
 
 
 def _box_sums(mask: Tensor, r: int) -> Tensor:
