@@ -299,7 +299,9 @@ def _rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
 
     q: np.ndarray = rotation_matrix_to_quaternion(torch.from_numpy(np.array(R, np.float64))).numpy()
     q = q / np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
+    sign = 1.0 if q[0] >= 0 else -1.0
+    out: np.ndarray = sign * q
+    return out
 
 
 @dataclass(frozen=True)
