@@ -5,18 +5,21 @@
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
 defaults) and nothing else, but ``previous_default``: the settings that
-were the default until the release that made today's (one iteration at
-full resolution, ``iters=(2, 2, 1)``, with the normals perturbed there,
+were the default until the release that made today's (grey levels at
+every level, ``colour_coarse=False``, and the network's depth as the prior
+at every level, ``coarse_prior_cost=0``; ``no_colour_coarse`` and
+``no_coarse_prior`` change one each, ``coarse_prior_all`` takes the
+coarse plane wherever its window had texture), and ``two_stops_ago``, the
+defaults of the release before that (also one iteration at full
+resolution, ``iters=(2, 2, 1)``, with the normals perturbed there,
 ``perturb_normal_finest=True``; ``one_fine_iter`` and
-``perturb_normal_finest`` change one each), and ``two_stops_ago``, the
-defaults of the release before that (also ``outside_cost=2``, a source
-that does not see a plane costs more than any match; ``prior_weight=0.5``;
-no speckle filter, ``speckle_size=0``; ``sigma_color=0.2``;
-``weak_match_cost=0.3``; ``outside_cost_2``, ``prior_0.5``,
-``no_speckles``, ``sigma_color_0.2`` and ``weak_match_0.3`` change one
-each from today's). ``two_levels`` drops the quarter-resolution level,
-``one_level`` runs four iterations at full resolution only.
-``sparse_9x9`` is the window of three releases ago
+``perturb_normal_finest`` change one each from today's). Rows that
+changed one setting from older defaults keep their names:
+``outside_cost_2`` (a source that does not see a plane costs more than
+any match), ``prior_0.5``, ``no_speckles`` (``speckle_size=0``),
+``sigma_color_0.2`` and ``weak_match_0.3``. ``two_levels`` drops the
+quarter-resolution level, ``one_level`` runs four iterations at full
+resolution only. ``sparse_9x9`` is the window of an older release
 (``window_radius=4, window_step=2``: 5 x 5 samples over 9 x 9 pixels;
 today's is the checkerboard of a 7 x 7 window, 25 samples, and
 ``dense_7x7`` all 49). ``seed_1`` and ``seed_2`` draw other random
@@ -78,17 +81,17 @@ ROWS: dict[str, dict[str, object]] = {
     "two_levels": {"iters": (2, 2)},
     "no_edge_fill": {"edge_fill": False},
     "no_speckles": {"speckle_size": 0},
-    "previous_default": {"iters": (2, 2, 1), "perturb_normal_finest": True},
+    "previous_default": {"colour_coarse": False, "coarse_prior_cost": 0.0},
+    "no_colour_coarse": {"colour_coarse": False},
+    "no_coarse_prior": {"coarse_prior_cost": 0.0},
+    "coarse_prior_all": {"coarse_prior_cost": 2.0},
     "one_fine_iter": {"iters": (2, 2, 1)},
     "perturb_normal_finest": {"perturb_normal_finest": True},
     "two_stops_ago": {
+        "colour_coarse": False,
+        "coarse_prior_cost": 0.0,
         "iters": (2, 2, 1),
         "perturb_normal_finest": True,
-        "outside_cost": 2.0,
-        "prior_weight": 0.5,
-        "speckle_size": 0,
-        "sigma_color": 0.2,
-        "weak_match_cost": 0.3,
     },
     "sigma_color_0.2": {"sigma_color": 0.2},
     "weak_match_0.3": {"weak_match_cost": 0.3},

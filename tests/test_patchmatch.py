@@ -313,6 +313,66 @@ def test_weak_texture_keeps_the_seed():
     assert bool((res.cost == 1).all())
 
 
+def test_colour_only_texture_is_matched_at_the_coarse_levels_and_kept():
+    """A texture of colour alone (constant luma): coarse colour levels match it, the prior keeps it.
+
+    The grey finest level sees no texture there, so only the prior decides;
+    with ``coarse_prior_cost`` the prior is the coarse colour match, without
+    it (or without ``colour_coarse``) the network's seed comes back.
+    """
+    images, K, poses, gt = plane_scene(*PLANES["slanted"])
+    luma = 0.299 * images[:, 0] + 0.587 * images[:, 1] + 0.114 * images[:, 2]
+    iso = (0.5 + 0.5 * (images - luma[:, None])).clamp(0, 1)
+    assert float((0.299 * iso[:, 0] + 0.587 * iso[:, 1] + 0.114 * iso[:, 2]).std()) < 1e-6
+    seed = 1.2 * gt
+    rows = {
+        "default": PatchMatchConfig(),
+        "grey": PatchMatchConfig(colour_coarse=False),
+        "network_prior": PatchMatchConfig(coarse_prior_cost=0.0),
+        "colour": PatchMatchConfig(colour=True),
+    }
+    err = {}
+    for name, cfg in rows.items():
+        res = patchmatch_refine(iso, K, poses, seed, config=cfg)
+        rel = interior((res.depth / gt - 1).abs())
+        err[name] = (float(rel.median()), float((rel < 1e-2).float().mean()))
+        assert bool(res.matched.any()) == (name == "colour")  # matched: at the finest level
+    assert err["default"][0] < 5e-3 and err["default"][1] > 0.7
+    assert err["colour"][0] < 5e-3 and err["colour"][1] > 0.9
+    assert err["grey"][0] > 0.15 and err["network_prior"][0] > 0.15
+
+
+def test_coarse_prior_takes_the_coarse_plane_only_where_it_matched():
+    from gdmvs.patchmatch import _coarse_prior, _prepare, _State
+
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=48, W=64)
+    P = poses @ G.inverse_pose(poses[:1])
+    cfg = PatchMatchConfig()
+    coarse = _prepare(
+        F.avg_pool2d(images, 2),
+        G.scale_intrinsics(K, 0.5),
+        P[1:],
+        gt[::2, ::2],
+        torch.ones(24, 32),
+        cfg,
+        None,
+    )
+    fine = _prepare(images, K, P[1:], 1.2 * gt, torch.ones_like(gt), cfg, None, False)
+    state = _State(coarse, [(coarse.prior_inv, -F.normalize(coarse.rays, dim=-1))], cfg)
+    state.photo = torch.linspace(0, 1, len(state.photo))  # cheaper towards the start
+    coarse_inv = torch.rand(len(fine.order), generator=torch.Generator().manual_seed(0))
+    out = _coarse_prior(state, fine, coarse_inv, 0.3)
+    # Brute force over raster pixels: the coarse pixel (u // 2, v // 2) decides.
+    for i in range(len(fine.order)):
+        u, v = (int(x) for x in fine.uv[i])
+        j = int(coarse.pos[(v // 2) * 32 + u // 2])
+        use = bool(coarse.textured[j]) and float(state.photo[j]) < 0.3
+        want = coarse_inv[i] if use else fine.prior_inv[i]
+        assert float(out.prior_inv[i]) == float(want)
+    assert torch.equal(out.prior_conf, fine.prior_conf)
+    assert 0 < int((out.prior_inv == coarse_inv).sum()) < len(fine.order)
+
+
 def plane_depths(normal, offset, K, poses, H, W) -> torch.Tensor:
     """``(V, H, W)`` z-depth of the plane ``n . X = offset`` (world frame) in each view, float64."""
     n = torch.tensor(normal, dtype=torch.float64)

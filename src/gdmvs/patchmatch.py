@@ -91,7 +91,13 @@ class PatchMatchConfig:
             [0, 1]); 0 weights the window by distance only.
         sigma_space: the window weight's spatial scale, pixels.
         colour: match the three colour channels (mean NCC) instead of grey
-            levels; about 2.3x slower.
+            levels at every level; 1.6x the time of grey (3.7x the network's
+            at 640x480 with 2 views, over the 3x budget).
+        colour_coarse: match the colour channels at every level but the
+            finest (on by default since this release: the coarse levels
+            hold a quarter of the pixels, so it costs about 10% more time;
+            with ``coarse_prior_cost`` it keeps colour-only texture's
+            matches through the grey finest level).
         view_selection: how the sources' costs combine: ``"weighted"``,
             per-pixel view weights shared by every candidate of an iteration
             (soft ACMM-style view selection), or ``"topk"``, the mean of each
@@ -102,6 +108,12 @@ class PatchMatchConfig:
             prior_scale)``, ``c`` the network's confidence; 0 turns it off.
         prior_scale: relative depth error where the prior turns from
             quadratic to linear.
+        coarse_prior_cost: at each level but the coarsest, the prior's depth
+            is the coarser level's plane where that level's window had
+            texture and its plane's photometric cost (``1 - NCC``, view
+            weighted) is below this; the network's elsewhere. 0 keeps the
+            network's depth as the prior at every level (the behaviour until
+            this release).
         perturb_px: first perturbation radius, pixels along the epipolar
             line of the source where the match moves fastest; halves every
             iteration of a level.
@@ -184,11 +196,13 @@ class PatchMatchConfig:
     sigma_color: float = 0.1
     sigma_space: float = 4.0
     colour: bool = False
+    colour_coarse: bool = True
     view_selection: str = "weighted"
     view_sigma: float = 0.2
     top_k: int = 2
     prior_weight: float = 0.25
     prior_scale: float = 0.1
+    coarse_prior_cost: float = 0.3
     perturb_px: float = 2.0
     perturb_normal: float = 0.3
     perturb_normal_finest: bool = False
@@ -260,6 +274,7 @@ class PatchMatchConfig:
             "occlusion_tol",
             "weak_match_cost",
             "subpixel_px",
+            "coarse_prior_cost",
         ):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v >= 0 or not math.isfinite(v):
@@ -291,19 +306,26 @@ class PatchMatchConfig:
 
     @property
     def chunk(self) -> int:
-        """Pixels whose planes are scored at once: ``chunk_pixels``, fewer for large windows.
+        """Pixels whose grey planes are scored at once: :meth:`chunk_for` one channel."""
+        return self.chunk_for(1)
 
-        A chunk's ``(pixels, samples)`` arrays are capped at :data:`_CHUNK_SAMPLES`
-        (32768 pixels of a 25-sample window): larger ones outgrow the CPU's
-        cache (on a 32 MB L3, the real pair's refinement took 2.20 s with
-        65536 pixels of 25 samples at a time, 1.38 s with 32768; with 49
-        samples 2.90 s at 33436 and 1.93 s at 16718; docs/performance.md).
+    def chunk_for(self, channels: int) -> int:
+        """Pixels scored at once with ``channels`` image channels: fewer for large windows.
+
+        A chunk's ``(pixels, channels, samples)`` arrays are capped at
+        :data:`_CHUNK_SAMPLES` (32768 pixels of a 25-sample grey window):
+        larger ones outgrow the CPU's cache (on a 32 MB L3, the real pair's
+        refinement took 2.20 s with 65536 pixels of 25 samples at a time,
+        1.38 s with 32768; with 49 samples 2.90 s at 33436 and 1.93 s at
+        16718; colour at 640x480 4.2 s with 32768 pixels, 2.3 s with 10922;
+        docs/performance.md).
 
         Example:
-            >>> PatchMatchConfig().chunk, PatchMatchConfig(window_pattern="grid").chunk
-            (32768, 16718)
+            >>> cfg = PatchMatchConfig()
+            >>> cfg.chunk, cfg.chunk_for(3), PatchMatchConfig(window_pattern="grid").chunk
+            (32768, 10922, 16718)
         """
-        return max(1, min(self.chunk_pixels, _CHUNK_SAMPLES // self.window_samples))
+        return max(1, min(self.chunk_pixels, _CHUNK_SAMPLES // (self.window_samples * channels)))
 
     def replace(self, **changes: object) -> PatchMatchConfig:
         """A copy with some fields changed (configs are never mutated)."""
@@ -403,6 +425,7 @@ class _Scene(NamedTuple):
     prior_conf: Tensor  # (N,) the network's confidence
     geo: _Geometric | None  # the sources' depth maps, for the geometric-consistency term
     outside_cost: float  # a source's cost of a plane it does not see
+    chunk: int  # positions scored at once (PatchMatchConfig.chunk_for this level's channels)
 
 
 class _Geometric(NamedTuple):
@@ -451,7 +474,7 @@ def _window_offsets(cfg: PatchMatchConfig, device: torch.device) -> Tensor:
 
 
 def _reference_windows(
-    ref: Tensor, offsets: Tensor, cfg: PatchMatchConfig, pos: Tensor
+    ref: Tensor, offsets: Tensor, cfg: PatchMatchConfig, pos: Tensor, chunk: int
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Window weights and standardised intensities of the reference, in position order.
 
@@ -470,6 +493,8 @@ def _reference_windows(
         cfg: the settings.
         pos: ``(N,)`` the position of each raster pixel (written there
             directly: no reordered copy of the ``(N, n)`` arrays is made).
+        chunk: pixels whose windows are built at once
+            (:meth:`PatchMatchConfig.chunk_for` the reference's channels).
 
     Returns:
         ``(centered (N, C, n) float16, centered_sum (N, C), weights (N, n)
@@ -494,8 +519,8 @@ def _reference_windows(
         weights = torch.empty(H * W, n, dtype=half, device=dev)
         weight_norm = torch.empty(H * W, dtype=ref.dtype, device=dev)
     textured = torch.empty(H * W, dtype=torch.bool, device=dev)
-    # Rows in blocks of about cfg.chunk pixels: the (pixels, n) temporaries stay small.
-    rows = max(1, cfg.chunk // W)
+    # Rows in blocks of about chunk pixels: the (pixels, n) temporaries stay small.
+    rows = max(1, chunk // W)
     for y0 in range(0, H, rows):
         y1 = min(y0 + rows, H)
         vals = torch.stack(
@@ -576,6 +601,7 @@ def _prepare(
     cfg: PatchMatchConfig,
     src_depth: Tensor | None = None,
     segments: bool = True,
+    colour: bool = False,
 ) -> _Scene:
     """One pyramid level's :class:`_Scene`.
 
@@ -584,7 +610,7 @@ def _prepare(
     """
     H, W = images.shape[-2:]
     dev = images.device
-    grey = _grey(images, cfg.colour)
+    grey = _grey(images, colour)
     offsets = _window_offsets(cfg, dev)
     pix = G.pixel_grid(H, W, torch.float32, dev)
     black = (pix.sum(-1).long() % 2).bool()
@@ -593,7 +619,7 @@ def _prepare(
     pos[order] = torch.arange(H * W, device=dev)
     pix = pix[order]
     centered, centered_sum, weights, weight_norm, textured = _reference_windows(
-        grey[0], offsets, cfg, pos
+        grey[0], offsets, cfg, pos, cfg.chunk_for(grey.shape[1])
     )
     K_inv = torch.linalg.inv(K[0])
     rays = G._apply(K_inv, G._homogeneous(pix))
@@ -648,6 +674,7 @@ def _prepare(
             max_px=cfg.geometric_max_px,
         ),
         outside_cost=cfg.outside_cost,
+        chunk=cfg.chunk_for(grey.shape[1]),
     )
 
 
@@ -920,7 +947,7 @@ class _State:
         plane, whose per-source costs are known (``per_source``).
         """
         cfg, sc = self.cfg, self.sc
-        for p, j in _chunks(px, cfg.chunk):
+        for p, j in _chunks(px, sc.chunk):
             known = self.per_source[:, p] if first_is_current else None
             per = self._candidate_costs(p, j, candidates, known)
             usable = torch.stack([_usable(sc, p, inv[j], nrm[j]) for inv, nrm in candidates])
@@ -994,7 +1021,7 @@ class _State:
         """
         photo, cost = torch.empty_like(inv), torch.empty_like(inv)
         per_source = torch.empty(self.per_source.shape[0], len(inv), device=inv.device)
-        for p, j in _chunks(px, self.cfg.chunk):
+        for p, j in _chunks(px, self.sc.chunk):
             per = _source_costs(self.sc, p, inv[j], normal[j])
             per_source[:, j] = per
             photo[j], cost[j] = self._score(p, per, self.weights[:, p], inv[j])
@@ -1006,7 +1033,7 @@ class _State:
         Most pixels get a new plane each time, so the whole slice is scored
         (no gathers); only when few do are they picked out first.
         """
-        sc, cfg = self.sc, self.cfg
+        sc = self.sc
         cur = self.inv[px]
         same = ((inv - cur).abs() <= 1e-6 * cur) & (normal == self.normal[px]).all(-1)
         ok = _usable(sc, px, inv, normal) & ~same
@@ -1027,8 +1054,8 @@ class _State:
         photo = torch.empty_like(inv)
         cost = torch.empty_like(inv)
         per = torch.empty(self.per_source.shape[0], len(inv), device=inv.device)
-        for i in range(0, len(p), cfg.chunk):
-            j = slice(i, i + cfg.chunk)
+        for i in range(0, len(p), sc.chunk):
+            j = slice(i, i + sc.chunk)
             per[:, j] = _source_costs(sc, p[j], inv[j], normal[j])
             photo[j], cost[j] = self._score(p[j], per[:, j], self.weights[:, p[j]], inv[j])
         better = cost < self.cost[p]
@@ -1112,7 +1139,7 @@ def _iterate(
                     candidates.append((cand, state.normal[j]))
             state.select(px, candidates)
             if radius_px > 0:
-                rate = _px_per_inverse_depth(sc, px, state.inv[px], cfg.chunk)
+                rate = _px_per_inverse_depth(sc, px, state.inv[px], sc.chunk)
                 shift = (2 * _uniform(P, gen, dev) - 1) * radius_px / rate
                 state.offer(px, state.inv[px] + shift, state.normal[px])
             if angle > 0 and (cfg.perturb_normal_finest or coarsest or not finest):
@@ -1133,7 +1160,7 @@ def _subpixel(state: _State, cfg: PatchMatchConfig) -> None:
     sc = state.sc
     px = slice(0, len(sc.order))  # every pixel at once: each step reads only its own plane
     inv, normal = state.inv[px], state.normal[px]
-    h = cfg.subpixel_px / _px_per_inverse_depth(sc, px, inv, cfg.chunk)
+    h = cfg.subpixel_px / _px_per_inverse_depth(sc, px, inv, sc.chunk)
     sides = []
     for sign in (-1.0, 1.0):
         cand = inv + sign * h
@@ -1201,11 +1228,15 @@ def patchmatch_refine(
         finest = imgs.shape[-2:] == images.shape[-2:]
         geo = source_depths / scale if source_depths is not None and finest else None
         coarsest = state is None
-        sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg, geo, segments=coarsest)
+        colour = cfg.colour or (cfg.colour_coarse and not finest)
+        sc = _prepare(imgs, K_l, src_T_ref, seed_l, conf_l, cfg, geo, coarsest, colour)
         # The coarsest level starts from the network's planes, each finer one from
-        # the level above (the network stays in the prior).
+        # the level above; the prior is the network's depth, at a finer level the
+        # coarser level's where that one matched (coarse_prior_cost).
         if state is not None:
             seeds = [_upsample_planes(state, sc)]
+            if cfg.coarse_prior_cost > 0:
+                sc = _coarse_prior(state, sc, seeds[0][0], cfg.coarse_prior_cost)
             state = None  # the coarse level's arrays go before the finer level's state is built
         elif cfg.use_network_seed:
             seeds = [(sc.prior_inv, G.depth_normals(seed_l, K_l[0]).reshape(-1, 3)[sc.order])]
@@ -1225,7 +1256,7 @@ def patchmatch_refine(
     speckles = cfg.fill_occluded and cfg.speckle_size > 0
     if speckles:
         every = slice(0, len(state.inv))
-        rate = state.raster(_px_per_inverse_depth(sc, every, state.inv, cfg.chunk))
+        rate = state.raster(_px_per_inverse_depth(sc, every, state.inv, sc.chunk))
     # The per-position arrays (windows, weights, rays: most of the memory) go now,
     # before the visibility steps allocate their own.
     del state, sc, seeds, levels
@@ -1322,11 +1353,11 @@ def plane_costs(
     H, W = depth.shape
     check_shape(normals, "normals", (H, W, 3))
     _, scale, src_T_ref = _scene_frame(poses)
-    sc = _prepare(images, K, src_T_ref, depth / scale, ones, cfg, segments=False)
+    sc = _prepare(images, K, src_T_ref, depth / scale, ones, cfg, segments=False, colour=cfg.colour)
     inv = (scale / depth).reshape(-1)[sc.order]
     n = normals.to(depth).reshape(-1, 3)[sc.order]
     out = torch.empty(len(src_T_ref), H * W, device=depth.device)
-    for p, j in _chunks(slice(0, len(inv)), cfg.chunk):
+    for p, j in _chunks(slice(0, len(inv)), sc.chunk):
         out[:, j] = _source_costs(sc, p, inv[j], n[j])
     raster = torch.empty_like(out)
     raster[:, sc.order] = out
@@ -1867,6 +1898,37 @@ def _pyramid(
     return out[::-1]
 
 
+def _coarse_parent(state: _State, fine: _Scene) -> Tensor:
+    """``(N_fine,)`` the coarse level's position of each fine position's coarse pixel.
+
+    Fine pixel ``u`` lies in coarse pixel ``floor(u / 2)`` (the area
+    convention); an odd last row or column of the fine level maps to the
+    coarse level's last.
+    """
+    h, w = state.sc.size
+    u = fine.uv[:, 0].div(2, rounding_mode="floor").clamp(max=w - 1)
+    v = fine.uv[:, 1].div(2, rounding_mode="floor").clamp(max=h - 1)
+    return state.sc.pos[v * w + u]
+
+
+def _coarse_prior(state: _State, fine: _Scene, coarse_inv: Tensor, max_cost: float) -> _Scene:
+    """``fine`` with its prior taken from the coarse level where that level matched.
+
+    Where the coarse pixel's window had texture and its plane's photometric
+    cost is below ``max_cost``, the prior's inverse depth becomes that plane's
+    (``coarse_inv``, the upsampled planes read along the fine rays); elsewhere
+    it stays the network's. The confidence stays the network's. A coarser
+    level's window covers twice the scene per level and averages the image
+    noise, so where it found a match its answer is better evidence than the
+    network's; where the finer level's window has no texture (grey levels
+    that differ only in colour, or a spread below ``min_texture``) the prior
+    alone decides, and it now keeps the coarse match (docs/design.md).
+    """
+    j = _coarse_parent(state, fine)
+    use = state.sc.textured[j] & (state.photo[j] < max_cost)
+    return fine._replace(prior_inv=torch.where(use, coarse_inv, fine.prior_inv))
+
+
 def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
     """The coarse level's planes at the next level's positions (nearest coarse pixel, exact plane).
 
@@ -1874,10 +1936,7 @@ def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
     the plane is the same in both (same camera), so its inverse depth is
     re-read along the fine pixel's ray.
     """
-    h, w = state.sc.size
-    u = fine.uv[:, 0].div(2, rounding_mode="floor").clamp(max=w - 1)
-    v = fine.uv[:, 1].div(2, rounding_mode="floor").clamp(max=h - 1)
-    j = state.sc.pos[v * w + u]
+    j = _coarse_parent(state, fine)
     inv = plane_depth_at(state.inv[j], state.normal[j], state.sc.rays[j], fine.rays)
     return inv, state.normal[j]
 
