@@ -49,7 +49,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -57,7 +56,6 @@ import eval_real
 
 from gdmvs import DepthPredictor
 from gdmvs.data.synthetic import heldout_scenes
-from gdmvs.io.images import resize_with_intrinsics
 from gdmvs.patchmatch import PatchMatchConfig, geometric_consistency_pass, patchmatch_refine
 
 ROWS: dict[str, dict[str, object]] = {
@@ -141,13 +139,8 @@ def main() -> None:
     seeds = [predict(s.images[0], s.images[1:], s.K, s.poses, refine=None) for s in scenes]
     pair = eval_real.load_pair()
     H, W = pair.depth.shape
-    size = (round(H * args.width / W), args.width)
-    left, K_l = resize_with_intrinsics(pair.left, pair.K_left, size)
-    right, K_r = resize_with_intrinsics(pair.right, pair.K_right, size)
-    K = torch.from_numpy(np.stack([K_l, K_r])).float()
-    poses = torch.from_numpy(eval_real.poses()).float()
-    images = torch.from_numpy(np.stack([left, right])).permute(0, 3, 1, 2).float() / 255
-    real_seed = predict(left, [right], K, poses, refine=None)
+    x = eval_real.resized_inputs(pair, args.width)
+    real_seed = predict(x.left, [x.right], x.K, x.poses, refine=None)
 
     def refine(images, K, poses, seed, cfg, name, scene_cache, key):
         """The row's depth of view 0 and the seconds it took."""
@@ -190,7 +183,7 @@ def main() -> None:
         }
         depth, took = real_seed.depth, 0.0
         if cfg is not None:
-            depth, took = refine(images, K, poses, real_seed, cfg, name, cache, "real")
+            depth, took = refine(x.images, x.K, x.poses, real_seed, cfg, name, cache, "real")
         real = {
             **eval_real.scores(eval_real._resize_inverse(depth.double().numpy(), (H, W)), pair),
             "seconds": round(took, 2),

@@ -74,6 +74,35 @@ def poses() -> np.ndarray:
     return P
 
 
+@dataclass(frozen=True)
+class PairInputs:
+    """The pair at a working size, as gdmvs takes it."""
+
+    left: np.ndarray  # (h, w, 3) uint8
+    right: np.ndarray
+    K: torch.Tensor  # (2, 3, 3) float32, scaled to the working size
+    poses: torch.Tensor  # (2, 4, 4) float32, world-to-camera
+    images: torch.Tensor  # (2, 3, h, w) float32 in [0, 1]
+
+
+def resized_inputs(pair: RealPair, width: int) -> PairInputs:
+    """The pair resized to ``width`` pixels wide (aspect kept), with its intrinsics."""
+    from gdmvs.io.images import resize_with_intrinsics
+
+    H, W = pair.depth.shape
+    size = (round(H * width / W), width)
+    left, K_l = resize_with_intrinsics(pair.left, pair.K_left, size)
+    right, K_r = resize_with_intrinsics(pair.right, pair.K_right, size)
+    images = torch.from_numpy(np.stack([left, right])).permute(0, 3, 1, 2).float() / 255
+    return PairInputs(
+        left,
+        right,
+        torch.from_numpy(np.stack([K_l, K_r])).float(),
+        torch.from_numpy(poses()).float(),
+        images,
+    )
+
+
 def _resize_inverse(depth: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     inv = torch.from_numpy(1.0 / depth)[None, None].double()
     up = F.interpolate(inv, size=size, mode="bilinear", align_corners=False)[0, 0]

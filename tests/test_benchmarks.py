@@ -265,3 +265,48 @@ def test_bench_fill_times_each_case():
     assert out["benchmark"] == "fill" and out["size"] == "40x64"
     assert set(out["seconds_by_kept_rows"]) == {"0", "1", "40"}
     assert all(t >= 0 for t in out["seconds_by_kept_rows"].values())
+
+
+def test_speckle_fill_finds_the_nearest_kept_pixel_and_continues_its_plane():
+    import torch
+
+    from gdmvs import geometry as G
+    from gdmvs.patchmatch import PatchMatchResult
+
+    sf = _load("speckle_fill.py")
+    gen = torch.Generator().manual_seed(0)
+    keep = torch.rand(7, 9, generator=gen) < 0.4
+    for dim in (0, 1):
+        for backwards in (False, True):
+            got = sf.nearest_kept(keep, dim, backwards)
+            for v in range(7):
+                for u in range(9):
+                    line = keep[v] if dim == 1 else keep[:, u]
+                    at = u if dim == 1 else v
+                    idx = range(at, len(line)) if backwards else range(at, -1, -1)
+                    expect = next((i for i in idx if line[i]), -1)  # brute force
+                    assert int(got[v, u]) == expect
+    # A slanted plane, kept everywhere but a hole: every direction continues it exactly.
+    H, W, f = 12, 16, 20.0
+    K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    rays = G.unproject(G.pixel_grid(H, W, torch.float32), torch.ones(H * W), K).reshape(H, W, 3)
+    n = torch.nn.functional.normalize(torch.tensor([0.3, -0.2, -1.0]), dim=0)
+    depth = 4.0 / -(rays @ n)  # the plane n . X = 4, in z-depth
+    hole = torch.zeros(H, W, dtype=torch.bool)
+    hole[4:7, 5:9] = True
+    res = PatchMatchResult(
+        depth=torch.where(hole, 99.0, depth), normals=n.expand(H, W, 3), cost=torch.zeros(H, W),
+        matched=~hole, hidden=torch.zeros_like(hole), speckle=hole,
+    )  # fmt: skip
+    planes = sf.direction_planes(res, K)
+    assert planes.isfinite().all()  # every pixel has a kept one in each direction
+    assert torch.allclose(planes[:, hole], depth[hole].expand(4, -1), rtol=1e-5)
+    # A hole in the top-left corner: nothing kept above (dim 0 forwards) or left of it.
+    corner = torch.zeros_like(hole)
+    corner[:3, :2] = True
+    planes = sf.direction_planes(res._replace(speckle=corner), K)
+    assert planes[0][corner].isnan().all() and planes[2][corner].isnan().all()
+    assert torch.allclose(planes[[1, 3]][:, corner], depth[corner].expand(2, -1), rtol=1e-5)
+    ref = depth * 1.1
+    candidates = torch.stack([depth, depth * 1.2, depth * 0.5])
+    assert torch.equal(sf.closest(ref, candidates), depth * 1.2)
