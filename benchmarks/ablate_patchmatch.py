@@ -22,7 +22,9 @@ quarter-resolution level, ``one_level`` runs four iterations at full
 resolution only. ``sparse_9x9`` is the window of an older release
 (``window_radius=4, window_step=2``: 5 x 5 samples over 9 x 9 pixels;
 today's is the checkerboard of a 7 x 7 window, 25 samples, and
-``dense_7x7`` all 49). ``seed_1`` and ``seed_2`` draw other random
+``dense_7x7`` all 49). ``min_texture_*`` leave more (or fewer) of the
+weakest windows to the prior, ``speckle_50`` and ``speckle_200`` change
+the speckle filter's largest segment. ``seed_1`` and ``seed_2`` draw other random
 planes and perturbations: the spread of the default row's figures.
 ``network`` is the bundled network's own output,
 the seed every other row refines. ``geometric`` adds the scene's second,
@@ -96,6 +98,11 @@ ROWS: dict[str, dict[str, object]] = {
     "outside_cost_2": {"outside_cost": 2.0},
     "prior_0.5": {"prior_weight": 0.5},
     "sparse_9x9": {"window_radius": 4, "window_step": 2},
+    "min_texture_0.001": {"min_texture": 1e-3},
+    "min_texture_0.003": {"min_texture": 3e-3},
+    "min_texture_0.004": {"min_texture": 4e-3},
+    "speckle_50": {"speckle_size": 50},
+    "speckle_200": {"speckle_size": 200},
     "seed_1": {"seed": 1},
     "seed_2": {"seed": 2},
     "geometric": {},

@@ -310,3 +310,16 @@ def test_speckle_fill_finds_the_nearest_kept_pixel_and_continues_its_plane():
     ref = depth * 1.1
     candidates = torch.stack([depth, depth * 1.2, depth * 0.5])
     assert torch.equal(sf.closest(ref, candidates), depth * 1.2)
+
+
+def test_patchmatch_ablation_rows_each_change_a_default():
+    from gdmvs.patchmatch import PatchMatchConfig
+
+    abl = _load("ablate_patchmatch.py")
+    default = PatchMatchConfig()
+    unchanged = {"network", "default", "geometric"}  # the seed, the defaults, the defaults + pass 2
+    for name, changes in abl.ROWS.items():
+        PatchMatchConfig(**changes)  # every row is a valid configuration
+        assert bool(changes) != (name in unchanged), name
+        if changes:  # a row whose settings are all today's defaults measures nothing
+            assert any(getattr(default, k) != v for k, v in changes.items()), name
