@@ -138,22 +138,17 @@ def run_gdmvs(
     """The depth at the ground truth's resolution, and the seconds the call took."""
     from gdmvs import DepthPredictor
     from gdmvs.config import preset
-    from gdmvs.io.images import resize_with_intrinsics
     from gdmvs.model import GDPoseMVS
 
     H, W = pair.depth.shape
-    size = (round(H * width / W), width)
-    left, K_l = resize_with_intrinsics(pair.left, pair.K_left, size)
-    right, K_r = resize_with_intrinsics(pair.right, pair.K_right, size)
+    x = resized_inputs(pair, width)
     if spec.startswith("untrained:"):
         torch.manual_seed(0)
         pred = DepthPredictor(model=GDPoseMVS(preset(spec.split(":", 1)[1])))
     else:
         pred = DepthPredictor(weights=spec)
     t0 = time.perf_counter()
-    res = pred(
-        left, [right], np.stack([K_l, K_r]), poses(), iters=iters, dtype=dtype, refine=refine
-    )
+    res = pred(x.left, [x.right], x.K, x.poses, iters=iters, dtype=dtype, refine=refine)
     seconds = time.perf_counter() - t0
     return _resize_inverse(res.depth.double().numpy(), (H, W)), seconds
 
