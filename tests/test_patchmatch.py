@@ -540,7 +540,9 @@ def test_an_island_the_search_cannot_fix_is_removed_and_filled():
     seed = gt.clone()
     seed[26:39, 34:47] = gt[26:39, 34:47] / 1.3  # nearer: seen by the sources, not occluded
     patch = (slice(29, 36), slice(37, 44))
-    cfg = PatchMatchConfig(iters=(2,))  # one level: no coarser view of the patch
+    # One level: no coarser view of the patch; no plane median, which would vote
+    # the patch's border pixels back onto the plane around it.
+    cfg = PatchMatchConfig(iters=(2,), median_passes=0)
     res = patchmatch_refine(images, K, poses, seed, config=cfg)
     kept = patchmatch_refine(images, K, poses, seed, config=cfg.replace(speckle_size=0))
     rel = (res.depth[patch] / gt[patch] - 1).abs()
@@ -853,6 +855,9 @@ def test_bad_inputs_name_the_argument():
         {"outside_cost": math.nan},
         {"speckle_size": -1},
         {"speckle_px": 0.0},
+        {"median_passes": -1},
+        {"median_radius": 0},
+        {"median_sigma": 0.0},
     ):
         with pytest.raises(InputError, match="PatchMatchConfig"):
             PatchMatchConfig(**bad)

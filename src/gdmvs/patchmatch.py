@@ -4,7 +4,8 @@ Multi-view PatchMatch on per-pixel planes (depth and normal), in the family of
 Gipuma (Galliani et al., ICCV 2015), ACMM (Xu and Tao, CVPR 2019) and COLMAP's
 ``patch_match_stereo`` (Schönberger et al., ECCV 2016), written in plain,
 vectorised torch: red-black (checkerboard) updates batched over pixels, on the
-CPU and CUDA alike. docs/design.md ("The PatchMatch refinement") has the
+CPU and CUDA alike, ending with a colour-weighted median of the neighbours'
+planes (:mod:`gdmvs.plane_median`). docs/design.md ("The PatchMatch refinement") has the
 algorithm, the reasons behind each default and the measured effect of each
 part.
 
@@ -34,6 +35,7 @@ from torch import Tensor
 
 from gdmvs import geometry as G
 from gdmvs.errors import InputError
+from gdmvs.plane_median import plane_median
 
 __all__ = [
     "PatchMatchConfig",
@@ -174,6 +176,20 @@ class PatchMatchConfig:
         propagate_best: how many of the 8 neighbours' planes each pixel tries
             per iteration: all 8 (Gipuma's pattern), or those whose own planes
             cost least at their own pixels (fewer to score).
+        median_passes: after the fills, replace each pixel's plane by the
+            colour-weighted median of its neighbours' planes continued to it
+            (:func:`gdmvs.plane_median.plane_median`, guided by the reference
+            image) this many times; 0 turns it off (the behaviour until this
+            release).
+        median_radius: that window's half-size in samples (a checkerboard of
+            the ``(2 r + 1)^2`` grid: 3 gives 25 samples).
+        median_step: pixels between its samples (2: 13 x 13 pixels).
+        median_sigma: colour scale of its weights (the Euclidean distance of
+            two pixels' colours in [0, 1]).
+        median_levels: apply it once at the end of every level but the finest
+            too (with that level's image), so that each finer level starts
+            from the filtered planes (the coarse prior's costs stay the
+            search's).
         chunk_pixels: pixels evaluated at once; bounds the memory. A window
             of more than 25 samples scores proportionally fewer at once
             (:attr:`chunk`), so that a chunk's sample arrays stay as large.
@@ -222,6 +238,11 @@ class PatchMatchConfig:
     geometric_iters: tuple[int, ...] = (1,)
     subpixel_px: float = 0.0
     propagate_best: int = 2
+    median_passes: int = 1
+    median_radius: int = 3
+    median_step: int = 2
+    median_sigma: float = 0.1
+    median_levels: bool = True
     chunk_pixels: int = 1 << 16
     seed: int = 0
 
@@ -243,6 +264,9 @@ class PatchMatchConfig:
             "random_per_iter": 0,
             "propagate_best": 1,
             "speckle_size": 0,
+            "median_passes": 0,
+            "median_radius": 1,
+            "median_step": 1,
             "chunk_pixels": 1,
             "seed": 0,
         }
@@ -289,7 +313,14 @@ class PatchMatchConfig:
             raise InputError(
                 "PatchMatchConfig.view_selection", "'weighted' or 'topk'", repr(self.view_selection)
             )
-        for name in ("sigma_space", "prior_scale", "view_sigma", "geometric_max_px", "speckle_px"):
+        for name in (
+            "sigma_space",
+            "prior_scale",
+            "view_sigma",
+            "geometric_max_px",
+            "speckle_px",
+            "median_sigma",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v > 0 or not math.isfinite(v):
                 raise InputError(f"PatchMatchConfig.{name}", "a finite number > 0", repr(v))
@@ -341,6 +372,8 @@ class PatchMatchResult(NamedTuple):
             facing the camera.
         cost: ``(H, W)`` the photometric cost ``1 - NCC`` averaged over the
             best sources, in [0, 2]; ``1`` where the window has no texture.
+            It is the search's plane's, before the fills and the plane
+            median (``median_passes``) move the depth.
         matched: ``(H, W)`` bool, the window had texture and some source saw
             the final plane unoccluded: the depth there is the photometric match.
         hidden: ``(H, W)`` bool, no source sees the pixel's point (outside
@@ -1244,6 +1277,8 @@ def patchmatch_refine(
             seeds = [_random_planes(sc, gen)]
         state = _State(sc, seeds, cfg)
         _iterate(state, iters, cfg, gen, coarsest, finest)
+        if not finest and cfg.median_levels:
+            _median_state(state, imgs[0], K_l[0], cfg)
         if finest and cfg.subpixel_px > 0:
             _subpixel(state, cfg)
     assert state is not None
@@ -1286,6 +1321,12 @@ def patchmatch_refine(
         normal = torch.where(keep_seed[..., None], G.depth_normals(depth, K[0]), normal)
         hidden = hidden | keep_seed
         speckle = speckle & ~keep_seed
+    for _ in range(cfg.median_passes):
+        # The search's planes are noisy where the cost is flat; a robust vote of the
+        # neighbours' planes, edge-aware through the image, fixes most of it.
+        inv, normal = plane_median(
+            inv, normal, K[0], images[0], cfg.median_radius, cfg.median_step, cfg.median_sigma
+        )
     return PatchMatchResult(
         depth=scale / inv,
         normals=normal,
@@ -1939,6 +1980,21 @@ def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
     j = _coarse_parent(state, fine)
     inv = plane_depth_at(state.inv[j], state.normal[j], state.sc.rays[j], fine.rays)
     return inv, state.normal[j]
+
+
+def _median_state(state: _State, image: Tensor, K: Tensor, cfg: PatchMatchConfig) -> None:
+    """:func:`plane_median` over a level's planes, in place (its costs stay the search's)."""
+    inv, normal = plane_median(
+        state.raster(state.inv),
+        state.raster(state.normal),
+        K,
+        image,
+        cfg.median_radius,
+        cfg.median_step,
+        cfg.median_sigma,
+    )
+    state.inv = inv.reshape(-1)[state.sc.order]
+    state.normal = normal.reshape(-1, 3)[state.sc.order]
 
 
 def _check_source_depths(source_depths: Tensor, images: Tensor) -> Tensor:
