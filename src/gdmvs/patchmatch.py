@@ -1324,9 +1324,7 @@ def patchmatch_refine(
     for _ in range(cfg.median_passes):
         # The search's planes are noisy where the cost is flat; a robust vote of the
         # neighbours' planes, edge-aware through the image, fixes most of it.
-        inv, normal = plane_median(
-            inv, normal, K[0], images[0], cfg.median_radius, cfg.median_step, cfg.median_sigma
-        )
+        inv, normal = _plane_median(inv, normal, K[0], images[0], cfg)
     return PatchMatchResult(
         depth=scale / inv,
         normals=normal,
@@ -1982,17 +1980,16 @@ def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
     return inv, state.normal[j]
 
 
+def _plane_median(
+    inv: Tensor, normal: Tensor, K: Tensor, image: Tensor, cfg: PatchMatchConfig
+) -> tuple[Tensor, Tensor]:
+    """:func:`plane_median` of ``(H, W)`` planes with the config's window and colour scale."""
+    return plane_median(inv, normal, K, image, cfg.median_radius, cfg.median_step, cfg.median_sigma)
+
+
 def _median_state(state: _State, image: Tensor, K: Tensor, cfg: PatchMatchConfig) -> None:
     """:func:`plane_median` over a level's planes, in place (its costs stay the search's)."""
-    inv, normal = plane_median(
-        state.raster(state.inv),
-        state.raster(state.normal),
-        K,
-        image,
-        cfg.median_radius,
-        cfg.median_step,
-        cfg.median_sigma,
-    )
+    inv, normal = _plane_median(state.raster(state.inv), state.raster(state.normal), K, image, cfg)
     state.inv = inv.reshape(-1)[state.sc.order]
     state.normal = normal.reshape(-1, 3)[state.sc.order]
 

@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from . import geometry as G
 from .errors import InputError
 
 __all__ = ["median_offsets", "plane_median"]
@@ -106,16 +107,13 @@ def plane_median(
     H, W = inv_depth.shape
     dt, dev = inv_depth.dtype, inv_depth.device
     K_inv = torch.linalg.inv(K.double()).to(dt)
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=dt, device=dev), torch.arange(W, dtype=dt, device=dev), indexing="ij"
-    )
-    # Pixel centres at integer coordinates (gdmvs.geometry.pixel_grid's convention).
-    rays = torch.stack([u, v, torch.ones_like(u)], dim=-1) @ K_inv.T
-    # inv = n.r / c along the plane n.X = c, so its gradient over the pixel is
-    # inv (n . K^-1 e_u) / (n . r); an edge-on plane (n.r = 0) gets none.
+    pix = G.pixel_grid(H, W, dt, dev).reshape(H, W, 2)
+    rays = torch.cat([pix, torch.ones_like(pix[..., :1])], dim=-1) @ K_inv.T
     valid = torch.isfinite(inv_depth) & (inv_depth >= 0) & torch.isfinite(normals).all(-1)
     inv_depth = torch.where(valid, inv_depth, 0)
     normals = torch.where(valid[..., None], normals, 0)
+    # inv = n.r / c along the plane n.X = c, so its gradient over the pixel is
+    # inv (n . K^-1 e_u) / (n . r); an edge-on plane (n.r = 0) gets none.
     facing = (normals * rays).sum(-1)
     safe = facing.abs() > 1e-6
     scale = torch.where(safe, inv_depth / torch.where(safe, facing, torch.ones_like(facing)), 0)
