@@ -27,7 +27,7 @@ def plane_inv(normal, offset, H: int, W: int) -> torch.Tensor:
     return (rays_of(H, W) @ n) / offset
 
 
-def brute_force(inv, normals, image, radius, step, sigma):
+def brute_force(inv, normals, image, radius, step, sigma, votes=None):
     """Per-pixel loops in float64: ray-plane intersection and a sorted weighted median."""
     H, W = inv.shape
     rays = rays_of(H, W)
@@ -49,10 +49,12 @@ def brute_force(inv, normals, image, radius, step, sigma):
                     ok = 0.5 * inv[yy, xx] < cont < 2 * inv[yy, xx]
                     vals.append(float(cont) if ok else float(inv[yy, xx]))
                     d2 = float(((image[:, yy, xx] - image[:, y, x]) ** 2).sum())
-                    wts.append(math.exp(-d2 / (2 * sigma**2)))
+                    vote = 1.0 if votes is None else float(votes[yy, xx])
+                    wts.append(math.exp(-d2 / (2 * sigma**2)) * vote)
             pairs = sorted(zip(vals, wts, strict=True))
             total, acc = sum(wts), 0.0
-            for v, w in pairs:
+            out[y, x] = inv[y, x]  # no votes: the pixel keeps its own
+            for v, w in pairs if total > 0 else ():
                 acc += w
                 if acc >= 0.5 * total:
                     out[y, x] = v
@@ -84,6 +86,21 @@ def test_matches_a_float64_brute_force(radius, step, sigma):
     got, _ = plane_median(inv, n, K, image, radius, step, sigma)
     want = brute_force(inv, n, image, radius, step, sigma)
     torch.testing.assert_close(got, want, rtol=1e-9, atol=0)
+
+
+def test_vote_weights_match_the_brute_force_and_a_voteless_pixel_keeps_its_plane():
+    inv, n, image = random_planes(9, 11, seed=7)
+    votes = torch.rand(9, 11, generator=torch.Generator().manual_seed(8), dtype=torch.float64)
+    votes[4, 5] = 0.0  # the centre of a window with votes left
+    votes[:3, :3] = 0.0  # a corner whose 1 x 1-step windows have none at all
+    got, _ = plane_median(inv, n, K, image, 1, 1, 0.3, vote_weight=votes)
+    want = brute_force(inv, n, image, 1, 1, 0.3, votes)
+    torch.testing.assert_close(got, want, rtol=1e-9, atol=0)
+    assert float(got[0, 0]) == float(inv[0, 0])  # no vote reaches it: kept
+    plain, _ = plane_median(inv, n, K, image, 1, 1, 0.3)
+    assert not torch.equal(got, plain)  # the votes change the result
+    ones, _ = plane_median(inv, n, K, image, 1, 1, 0.3, vote_weight=torch.ones_like(inv))
+    assert torch.equal(ones, plain)
 
 
 def test_a_slanted_plane_is_left_as_it_is_and_outliers_on_it_are_voted_out():
@@ -158,3 +175,7 @@ def test_bad_inputs_name_the_argument():
         plane_median(inv, n, K, image, step=True)  # type: ignore[arg-type]
     with pytest.raises(InputError, match="sigma"):
         plane_median(inv, n, K, image, sigma=0.0)
+    with pytest.raises(InputError, match="vote_weight"):
+        plane_median(inv, n, K, image, vote_weight=-torch.ones_like(inv))
+    with pytest.raises(InputError, match="vote_weight"):
+        plane_median(inv, n, K, image, vote_weight=torch.ones(6, 6))

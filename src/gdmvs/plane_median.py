@@ -59,6 +59,7 @@ def plane_median(
     step: int = 2,
     sigma: float = 0.1,
     chunk: int = 1 << 21,
+    vote_weight: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Replace each pixel's plane by the colour-weighted median of its neighbours' planes.
 
@@ -86,6 +87,9 @@ def plane_median(
         sigma: colour scale of the weights, in the image's units.
         chunk: pixels times samples processed at once (rows at a time): bounds
             the memory, not the result.
+        vote_weight: ``(H, W)`` non-negative factor on each pixel's vote in
+            its neighbours' medians (e.g. falling with its match cost);
+            ``None``: 1 everywhere.
 
     Returns:
         ``(inv_depth, normals)``: ``(H, W)`` and ``(H, W, 3)``, new tensors.
@@ -102,7 +106,7 @@ def plane_median(
         >>> float(out[10, 10])
         0.5
     """
-    _check(inv_depth, normals, K, image, radius, step, sigma)
+    _check(inv_depth, normals, K, image, radius, step, sigma, vote_weight)
     inv_in, normals_in = inv_depth, normals
     H, W = inv_depth.shape
     dt, dev = inv_depth.dtype, inv_depth.device
@@ -123,9 +127,11 @@ def plane_median(
     pad = (p, p, p, p)
     planes = F.pad(torch.stack([inv_depth, grad_u, grad_v])[None], pad, mode="replicate")[0]
     guide = F.pad(image.to(dt)[None], pad, mode="replicate")[0]
-    inside = F.pad(valid.to(dt)[None, None], pad)[0, 0]
+    votes = valid.to(dt) if vote_weight is None else valid * vote_weight.to(dt)
+    inside = F.pad(votes[None, None], pad)[0, 0]
     out_inv = torch.empty_like(inv_depth)
     out_n = torch.empty_like(normals)
+    voted = torch.empty_like(valid)
     rows = max(1, chunk // (W * len(offsets)))
     for r0 in range(0, H, rows):
         r1 = min(H, r0 + rows)
@@ -141,13 +147,16 @@ def plane_median(
         vals, order = torch.stack(values, dim=-1).sort(dim=-1)
         cum = torch.stack(weights, dim=-1).gather(-1, order).cumsum(-1)
         # The first sample whose cumulative weight reaches half has a positive weight
-        # (the sum only grows there), so it is inside the image.
+        # (the sum only grows there), so it is inside the image; a pixel without
+        # votes (all of them weighted 0) keeps its own plane below.
         pick = (cum < 0.5 * cum[..., -1:]).sum(-1, keepdim=True).clamp(max=len(offsets) - 1)
+        voted[r0:r1] = cum[..., -1] > 0
         out_inv[r0:r1] = vals.gather(-1, pick)[..., 0]
         chosen = offsets[order.gather(-1, pick)[..., 0]]
         row = torch.arange(r0, r1, device=dev)[:, None] + chosen[..., 1]
         col = torch.arange(W, device=dev)[None, :] + chosen[..., 0]
         out_n[r0:r1] = normals[row.clamp(0, H - 1), col.clamp(0, W - 1)]
+    valid = valid & voted
     out_n = torch.where(valid[..., None], out_n, normals_in)
     return torch.where(valid, out_inv, inv_in), out_n
 
@@ -160,6 +169,7 @@ def _check(
     radius: int,
     step: int,
     sigma: float,
+    vote_weight: Tensor | None = None,
 ) -> None:
     if inv_depth.ndim != 2 or not inv_depth.is_floating_point():
         raise InputError("inv_depth", "a float (H, W) tensor", str(tuple(inv_depth.shape)))
@@ -175,3 +185,9 @@ def _check(
             raise InputError(name, "an int >= 1", repr(val))
     if not sigma > 0:
         raise InputError("sigma", "a float > 0", repr(sigma))
+    if vote_weight is not None and (
+        tuple(vote_weight.shape) != (H, W) or not bool((vote_weight >= 0).all())
+    ):
+        raise InputError(
+            "vote_weight", f"a non-negative ({H}, {W}) tensor", str(tuple(vote_weight.shape))
+        )
