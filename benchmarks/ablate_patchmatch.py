@@ -4,14 +4,19 @@
     python benchmarks/ablate_patchmatch.py --scenes 50 --rows default no_prior
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
-defaults) and nothing else, but ``previous_default``: the settings that
-were the default until the release that made today's (grey levels at
-every level, ``colour_coarse=False``, and the network's depth as the prior
-at every level, ``coarse_prior_cost=0``; ``no_colour_coarse`` and
-``no_coarse_prior`` change one each, ``coarse_prior_all`` takes the
-coarse plane wherever its window had texture), and ``two_stops_ago``, the
-defaults of the release before that (also one iteration at full
-resolution, ``iters=(2, 2, 1)``, with the normals perturbed there,
+defaults) and nothing else, but ``previous_default``: the last release's
+plane median (one pass of 25 samples over 13 x 13 pixels, votes weighted
+by colour alone: ``median_cost_scale=0, median_passes=1,
+median_radius=3, median_step=2``; ``median_no_cost`` and ``median_1_pass``
+change one each, ``median_3_passes`` and ``median_step_3`` go the other
+way, ``median_final_only`` and ``median_levels_only`` keep one of its two
+places), ``two_stops_ago`` (no plane median at all), ``three_stops_ago``
+(also grey levels at every level, ``colour_coarse=False``, and the
+network's depth as the prior at every level, ``coarse_prior_cost=0``;
+``no_colour_coarse`` and ``no_coarse_prior`` change one each,
+``coarse_prior_all`` takes the coarse plane wherever its window had
+texture) and ``four_stops_ago`` (also one iteration at full resolution,
+``iters=(2, 2, 1)``, with the normals perturbed there,
 ``perturb_normal_finest=True``; ``one_fine_iter`` and
 ``perturb_normal_finest`` change one each from today's). Rows that
 changed one setting from older defaults keep their names:
@@ -81,24 +86,31 @@ ROWS: dict[str, dict[str, object]] = {
     "two_levels": {"iters": (2, 2)},
     "no_edge_fill": {"edge_fill": False},
     "no_speckles": {"speckle_size": 0},
-    "previous_default": {"median_passes": 0, "median_levels": False},
+    "previous_default": {
+        "median_cost_scale": 0.0,
+        "median_passes": 1,
+        "median_radius": 3,
+        "median_step": 2,
+    },
+    "median_no_cost": {"median_cost_scale": 0.0},
+    "median_1_pass": {"median_passes": 1},
+    "median_3_passes": {"median_passes": 3},
+    "median_step_3": {"median_step": 3},
     "median_final_only": {"median_levels": False},
     "median_levels_only": {"median_passes": 0},
-    "median_2_passes": {"median_passes": 2},
-    "median_sigma_0.05": {"median_sigma": 0.05},
-    "median_radius_4": {"median_radius": 4},
     "no_colour_coarse": {"colour_coarse": False},
     "no_coarse_prior": {"coarse_prior_cost": 0.0},
     "coarse_prior_all": {"coarse_prior_cost": 2.0},
     "one_fine_iter": {"iters": (2, 2, 1)},
     "perturb_normal_finest": {"perturb_normal_finest": True},
-    "two_stops_ago": {
+    "two_stops_ago": {"median_passes": 0, "median_levels": False},
+    "three_stops_ago": {
         "colour_coarse": False,
         "coarse_prior_cost": 0.0,
         "median_passes": 0,
         "median_levels": False,
     },
-    "three_stops_ago": {
+    "four_stops_ago": {
         "colour_coarse": False,
         "coarse_prior_cost": 0.0,
         "median_passes": 0,

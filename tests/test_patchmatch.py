@@ -14,6 +14,7 @@ from gdmvs.errors import InputError, InputTypeError
 from gdmvs.patchmatch import (
     PatchMatchConfig,
     _geometric_costs,
+    _plane_median,
     _prepare,
     _source_costs,
     geometric_consistency_pass,
@@ -858,6 +859,8 @@ def test_bad_inputs_name_the_argument():
         {"median_passes": -1},
         {"median_radius": 0},
         {"median_sigma": 0.0},
+        {"median_cost_scale": -1.0},
+        {"median_cost_scale": math.inf},
     ):
         with pytest.raises(InputError, match="PatchMatchConfig"):
             PatchMatchConfig(**bad)
@@ -926,3 +929,54 @@ def test_perturb_normal_finest_leaves_the_finest_levels_normals_alone(monkeypatc
         images, K, poses, 1.1 * gt, config=PatchMatchConfig(iters=(1,), perturb_normal_finest=False)
     )
     assert set(sizes) == {half_fine}
+
+
+def test_median_cost_scale_lets_well_matched_planes_outvote_a_poorly_matched_majority():
+    # Two fronto-parallel planes meet at column 10 of a uniform image: the left one
+    # matched poorly (cost 1.5), the right one well (0.05). Column 9's 17 x 17
+    # window (the default's) holds more left samples than right ones, so colour alone keeps the
+    # left plane there; weighted by the cost, the right one wins.
+    H, W = 20, 24
+    inv = torch.full((H, W), 0.5)
+    inv[:, :10] = 1.0
+    cost = torch.full((H, W), 0.05)
+    cost[:, :10] = 1.5
+    normal = torch.tensor([0.0, 0.0, -1.0]).expand(H, W, 3).contiguous()
+    K = torch.tensor([[30.0, 0.0, 12.0], [0.0, 30.0, 10.0], [0.0, 0.0, 1.0]])
+    image = torch.full((3, H, W), 0.5)
+    plain, _ = _plane_median(inv, normal, K, image, cost, PatchMatchConfig(median_cost_scale=0.0))
+    weighted, _ = _plane_median(
+        inv, normal, K, image, cost, PatchMatchConfig(median_cost_scale=0.5)
+    )
+    assert torch.equal(plain[:, 9], inv[:, 9])
+    assert bool((weighted[:, 9] == 0.5).all())
+    assert torch.equal(weighted[:, 10:], inv[:, 10:])  # the right plane keeps itself
+
+
+def test_a_plane_left_behind_the_camera_takes_the_seed_depth(monkeypatch):
+    # Where the search's plane at a pixel ends behind the camera (or at infinity)
+    # and nothing replaced it, the output is the seed's depth and normal there,
+    # never a negative or infinite depth; every other pixel is the search's.
+    import gdmvs.patchmatch as pm
+
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=40, W=48)
+    seed = gt * 1.1
+    cfg = PatchMatchConfig(iters=(1,), median_levels=False)
+    clean = patchmatch_refine(images, K, poses, seed, torch.ones_like(seed), cfg)
+    real_median = pm._plane_median
+
+    def broken(inv, normal, K_ref, image, cost, c):
+        inv, normal = real_median(inv, normal, K_ref, image, cost, c)
+        inv = inv.clone()
+        inv[5, 7], inv[20, 30] = -0.5, 0.0
+        return inv, normal
+
+    monkeypatch.setattr(pm, "_plane_median", broken)
+    res = patchmatch_refine(images, K, poses, seed, torch.ones_like(seed), cfg)
+    assert bool(torch.isfinite(res.depth).all()) and bool((res.depth > 0).all())
+    for y, x in ((5, 7), (20, 30)):
+        assert float(res.depth[y, x]) == pytest.approx(float(seed[y, x]), rel=1e-5)
+        assert not bool(res.matched[y, x])
+    others = torch.ones_like(seed, dtype=torch.bool)
+    others[5, 7] = others[20, 30] = False
+    assert torch.equal(res.depth[others], clean.depth[others])

@@ -179,17 +179,24 @@ class PatchMatchConfig:
         median_passes: after the fills, replace each pixel's plane by the
             colour-weighted median of its neighbours' planes continued to it
             (:func:`gdmvs.plane_median.plane_median`, guided by the reference
-            image) this many times; 0 turns it off (the behaviour until this
-            release).
+            image) this many times; 0 turns it off.
         median_radius: that window's half-size in samples (a checkerboard of
-            the ``(2 r + 1)^2`` grid: 3 gives 25 samples).
-        median_step: pixels between its samples (2: 13 x 13 pixels).
+            the ``(2 r + 1)^2`` grid: 2 gives 13 samples, 3 25).
+        median_step: pixels between its samples (radius 2, step 4: 17 x 17
+            pixels).
         median_sigma: colour scale of its weights (the Euclidean distance of
             two pixels' colours in [0, 1]).
         median_levels: apply it once at the end of every level but the finest
             too (with that level's image), so that each finer level starts
             from the filtered planes (the coarse prior's costs stay the
             search's).
+        median_cost_scale: a neighbour's vote in the median is also weighted
+            ``exp(-cost / median_cost_scale)``, ``cost`` its plane's
+            photometric cost (``PatchMatchResult.cost``: 1 without texture),
+            so that well-matched planes outvote poorly matched ones; 0 turns
+            it off (the colour weights alone). ``median_cost_scale=0,
+            median_passes=1, median_radius=3, median_step=2`` are the
+            previous release's settings (docs/design.md, step 9).
         chunk_pixels: pixels evaluated at once; bounds the memory. A window
             of more than 25 samples scores proportionally fewer at once
             (:attr:`chunk`), so that a chunk's sample arrays stay as large.
@@ -238,11 +245,12 @@ class PatchMatchConfig:
     geometric_iters: tuple[int, ...] = (1,)
     subpixel_px: float = 0.0
     propagate_best: int = 2
-    median_passes: int = 1
-    median_radius: int = 3
-    median_step: int = 2
+    median_passes: int = 2
+    median_radius: int = 2
+    median_step: int = 4
     median_sigma: float = 0.1
     median_levels: bool = True
+    median_cost_scale: float = 0.7
     chunk_pixels: int = 1 << 16
     seed: int = 0
 
@@ -299,6 +307,7 @@ class PatchMatchConfig:
             "weak_match_cost",
             "subpixel_px",
             "coarse_prior_cost",
+            "median_cost_scale",
         ):
             v = getattr(self, name)
             if not isinstance(v, int | float) or not v >= 0 or not math.isfinite(v):
@@ -1324,7 +1333,15 @@ def patchmatch_refine(
     for _ in range(cfg.median_passes):
         # The search's planes are noisy where the cost is flat; a robust vote of the
         # neighbours' planes, edge-aware through the image, fixes most of it.
-        inv, normal = _plane_median(inv, normal, K[0], images[0], cfg)
+        inv, normal = _plane_median(inv, normal, K[0], images[0], cost, cfg)
+    # A plane continued from a coarser level can end behind the camera (a steep
+    # plane re-read along another ray) where no candidate could replace it: the
+    # seed's depth is the answer there, never a negative or infinite one.
+    behind = ~(inv > 0) | ~torch.isfinite(inv)
+    if bool(behind.any()):
+        inv = torch.where(behind, scale / depth, inv)
+        normal = torch.where(behind[..., None], G.depth_normals(depth, K[0]), normal)
+        matched = matched & ~behind
     return PatchMatchResult(
         depth=scale / inv,
         normals=normal,
@@ -1981,15 +1998,36 @@ def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
 
 
 def _plane_median(
-    inv: Tensor, normal: Tensor, K: Tensor, image: Tensor, cfg: PatchMatchConfig
+    inv: Tensor, normal: Tensor, K: Tensor, image: Tensor, cost: Tensor, cfg: PatchMatchConfig
 ) -> tuple[Tensor, Tensor]:
     """:func:`plane_median` of ``(H, W)`` planes with the config's window and colour scale."""
-    return plane_median(inv, normal, K, image, cfg.median_radius, cfg.median_step, cfg.median_sigma)
+    votes = None
+    if cfg.median_cost_scale > 0:
+        # A cost that is not finite (a degenerate rig's plane) votes as the worst match.
+        worst = cost.nan_to_num(2.0, 2.0, 2.0).clamp(0, 2)
+        votes = torch.exp(worst * (-1 / cfg.median_cost_scale))
+    return plane_median(
+        inv,
+        normal,
+        K,
+        image,
+        cfg.median_radius,
+        cfg.median_step,
+        cfg.median_sigma,
+        vote_weight=votes,
+    )
 
 
 def _median_state(state: _State, image: Tensor, K: Tensor, cfg: PatchMatchConfig) -> None:
     """:func:`plane_median` over a level's planes, in place (its costs stay the search's)."""
-    inv, normal = _plane_median(state.raster(state.inv), state.raster(state.normal), K, image, cfg)
+    inv, normal = _plane_median(
+        state.raster(state.inv),
+        state.raster(state.normal),
+        K,
+        image,
+        state.raster(state.photo),
+        cfg,
+    )
     state.inv = inv.reshape(-1)[state.sc.order]
     state.normal = normal.reshape(-1, 3)[state.sc.order]
 
