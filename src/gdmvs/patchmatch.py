@@ -1326,8 +1326,7 @@ def patchmatch_refine(
         & ~at_edge
     )
     if bool(keep_seed.any()):
-        inv = torch.where(keep_seed, scale / depth, inv)
-        normal = torch.where(keep_seed[..., None], G.depth_normals(depth, K[0]), normal)
+        inv, normal = _seed_where(keep_seed, inv, normal, depth, K[0], scale)
         hidden = hidden | keep_seed
         speckle = speckle & ~keep_seed
     for _ in range(cfg.median_passes):
@@ -1339,8 +1338,7 @@ def patchmatch_refine(
     # seed's depth is the answer there, never a negative or infinite one.
     behind = ~(inv > 0) | ~torch.isfinite(inv)
     if bool(behind.any()):
-        inv = torch.where(behind, scale / depth, inv)
-        normal = torch.where(behind[..., None], G.depth_normals(depth, K[0]), normal)
+        inv, normal = _seed_where(behind, inv, normal, depth, K[0], scale)
         matched = matched & ~behind
     return PatchMatchResult(
         depth=scale / inv,
@@ -1995,6 +1993,18 @@ def _upsample_planes(state: _State, fine: _Scene) -> tuple[Tensor, Tensor]:
     j = _coarse_parent(state, fine)
     inv = plane_depth_at(state.inv[j], state.normal[j], state.sc.rays[j], fine.rays)
     return inv, state.normal[j]
+
+
+def _seed_where(
+    mask: Tensor, inv: Tensor, normal: Tensor, depth: Tensor, K: Tensor, scale: float
+) -> tuple[Tensor, Tensor]:
+    """``(inv, normal)`` with the seed's plane where ``mask``: ``scale / depth`` and its normals.
+
+    ``mask``, ``inv`` and ``depth`` are ``(H, W)``, ``normal`` ``(H, W, 3)``,
+    ``K`` the reference's ``(3, 3)``; ``inv`` is in the unit of ``scale``.
+    """
+    inv = torch.where(mask, scale / depth, inv)
+    return inv, torch.where(mask[..., None], G.depth_normals(depth, K), normal)
 
 
 def _plane_median(

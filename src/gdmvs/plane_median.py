@@ -185,9 +185,8 @@ def _check(
             raise InputError(name, "an int >= 1", repr(val))
     if not sigma > 0:
         raise InputError("sigma", "a float > 0", repr(sigma))
-    if vote_weight is not None and (
-        tuple(vote_weight.shape) != (H, W) or not bool((vote_weight >= 0).all())
-    ):
-        raise InputError(
-            "vote_weight", f"a non-negative ({H}, {W}) tensor", str(tuple(vote_weight.shape))
-        )
+    if vote_weight is not None:
+        if tuple(vote_weight.shape) != (H, W):
+            raise InputError("vote_weight", f"shape ({H}, {W})", str(tuple(vote_weight.shape)))
+        if not bool((vote_weight >= 0).all()):  # negative or NaN
+            raise InputError("vote_weight", "values >= 0", f"min {float(vote_weight.min())}")
