@@ -4,21 +4,28 @@
     python benchmarks/ablate_patchmatch.py --scenes 50 --rows default no_prior
 
 Each row changes one setting of ``PatchMatchConfig()`` (the shipped
-defaults) and nothing else, but ``previous_default``: the last release's
-plane median (one pass of 25 samples over 13 x 13 pixels, votes weighted
-by colour alone: ``median_cost_scale=0, median_passes=1,
-median_radius=3, median_step=2``; ``median_no_cost`` and ``median_1_pass``
-change one each, ``median_3_passes`` and ``median_step_3`` go the other
-way, ``median_final_only`` and ``median_levels_only`` keep one of its two
-places), ``two_stops_ago`` (no plane median at all), ``three_stops_ago``
-(also grey levels at every level, ``colour_coarse=False``, and the
-network's depth as the prior at every level, ``coarse_prior_cost=0``;
+defaults) and nothing else, but the rows named after a release.
+``previous_default`` is the last release's defaults (``LAST`` below: the
+prior at weight 0.25 and scale 0.1, two iterations at the quarter level,
+``view_sigma=0.2``, no median between the finest level's iterations);
+``last_prior``, ``last_iters``, ``last_view_sigma`` and
+``no_median_between`` put back one part each, ``prior_0.02``,
+``prior_scale_0.1`` and ``iters_322`` are neighbours of today's values.
+``two_stops_ago`` is also the plane median of the release before
+(one pass of 25 samples over 13 x 13 pixels, votes weighted by colour
+alone: ``median_cost_scale=0, median_passes=1, median_radius=3,
+median_step=2``; ``median_no_cost`` and ``median_1_pass`` change one each
+from today's, ``median_3_passes`` and ``median_step_3`` go the other way,
+``median_final_only`` and ``median_levels_only`` keep one of its places),
+``three_stops_ago`` has no plane median at all, ``four_stops_ago`` also
+grey levels at every level (``colour_coarse=False``) and the network's
+depth as the prior at every level (``coarse_prior_cost=0``;
 ``no_colour_coarse`` and ``no_coarse_prior`` change one each,
 ``coarse_prior_all`` takes the coarse plane wherever its window had
-texture) and ``four_stops_ago`` (also one iteration at full resolution,
-``iters=(2, 2, 1)``, with the normals perturbed there,
-``perturb_normal_finest=True``; ``one_fine_iter`` and
-``perturb_normal_finest`` change one each from today's). Rows that
+texture), and ``five_stops_ago`` also one iteration at full resolution
+(``iters=(2, 2, 1)``) with the normals perturbed there
+(``perturb_normal_finest=True``; ``one_fine_iter``, ``iters=(4, 2, 1)``,
+and ``perturb_normal_finest`` change one each from today's). Rows that
 changed one setting from older defaults keep their names:
 ``outside_cost_2`` (a source that does not see a plane costs more than
 any match), ``prior_0.5``, ``no_speckles`` (``speckle_size=0``),
@@ -65,6 +72,14 @@ from gdmvs import DepthPredictor
 from gdmvs.data.synthetic import heldout_scenes
 from gdmvs.patchmatch import PatchMatchConfig, geometric_consistency_pass, patchmatch_refine
 
+# The last release's defaults where this one's differ (docs/design.md, step 9).
+LAST: dict[str, object] = {
+    "prior_weight": 0.25,
+    "prior_scale": 0.1,
+    "iters": (2, 2, 2),
+    "view_sigma": 0.2,
+    "median_between": False,
+}
 ROWS: dict[str, dict[str, object]] = {
     "network": {},
     "default": {},
@@ -86,7 +101,16 @@ ROWS: dict[str, dict[str, object]] = {
     "two_levels": {"iters": (2, 2)},
     "no_edge_fill": {"edge_fill": False},
     "no_speckles": {"speckle_size": 0},
-    "previous_default": {
+    "previous_default": dict(LAST),
+    "last_prior": {"prior_weight": 0.25, "prior_scale": 0.1},
+    "last_iters": {"iters": (2, 2, 2)},
+    "last_view_sigma": {"view_sigma": 0.2},
+    "no_median_between": {"median_between": False},
+    "prior_0.02": {"prior_weight": 0.02},
+    "prior_scale_0.1": {"prior_scale": 0.1},
+    "iters_322": {"iters": (3, 2, 2)},
+    "two_stops_ago": {
+        **LAST,
         "median_cost_scale": 0.0,
         "median_passes": 1,
         "median_radius": 3,
@@ -96,21 +120,23 @@ ROWS: dict[str, dict[str, object]] = {
     "median_1_pass": {"median_passes": 1},
     "median_3_passes": {"median_passes": 3},
     "median_step_3": {"median_step": 3},
-    "median_final_only": {"median_levels": False},
-    "median_levels_only": {"median_passes": 0},
+    "median_final_only": {"median_levels": False, "median_between": False},
+    "median_levels_only": {"median_passes": 0, "median_between": False},
     "no_colour_coarse": {"colour_coarse": False},
     "no_coarse_prior": {"coarse_prior_cost": 0.0},
     "coarse_prior_all": {"coarse_prior_cost": 2.0},
-    "one_fine_iter": {"iters": (2, 2, 1)},
+    "one_fine_iter": {"iters": (4, 2, 1)},
     "perturb_normal_finest": {"perturb_normal_finest": True},
-    "two_stops_ago": {"median_passes": 0, "median_levels": False},
-    "three_stops_ago": {
+    "three_stops_ago": {**LAST, "median_passes": 0, "median_levels": False},
+    "four_stops_ago": {
+        **LAST,
         "colour_coarse": False,
         "coarse_prior_cost": 0.0,
         "median_passes": 0,
         "median_levels": False,
     },
-    "four_stops_ago": {
+    "five_stops_ago": {
+        **LAST,
         "colour_coarse": False,
         "coarse_prior_cost": 0.0,
         "median_passes": 0,

@@ -262,13 +262,13 @@ def equivariant(a: torch.Tensor, b: torch.Tensor) -> bool:
     """The documented form of the refinement's equivariances (docs/design.md).
 
     A pixel whose candidates tie within float32 rounding may take another path
-    (1-2% of the pixels, each landing on an equally good plane), so: the
-    median differs by less than 1e-6, 98% of the pixels by less than 1e-4 and
-    99.5% by less than 1%. A true error (a unit taken for another, a scale
-    missed) moves every pixel.
+    (2-5% of the pixels on the textured planes below, each landing on an
+    equally good plane), so: the median differs by less than 1e-6, 95% of
+    the pixels by less than 1e-4 and 99% by less than 1%. A true error (a
+    unit taken for another, a scale missed) moves every pixel.
     """
     rel = (a / b - 1).abs()
-    return bool(rel.median() < 1e-6) and agree(a, b) > 0.98 and agree(a, b, 1e-2) > 0.995
+    return bool(rel.median() < 1e-6) and agree(a, b) > 0.95 and agree(a, b, 1e-2) > 0.99
 
 
 def test_scaling_the_translations_scales_the_depth():
@@ -543,7 +543,7 @@ def test_an_island_the_search_cannot_fix_is_removed_and_filled():
     patch = (slice(29, 36), slice(37, 44))
     # One level: no coarser view of the patch; no plane median, which would vote
     # the patch's border pixels back onto the plane around it.
-    cfg = PatchMatchConfig(iters=(2,), median_passes=0)
+    cfg = PatchMatchConfig(iters=(2,), median_passes=0, median_between=False)
     res = patchmatch_refine(images, K, poses, seed, config=cfg)
     kept = patchmatch_refine(images, K, poses, seed, config=cfg.replace(speckle_size=0))
     rel = (res.depth[patch] / gt[patch] - 1).abs()
@@ -823,8 +823,8 @@ def test_refinement_fills_the_strip_no_source_sees_from_the_surface():
 
 def test_small_images_run_the_coarse_levels_they_are_too_small_for_at_their_coarsest():
     images, K, poses, gt = plane_scene((0.0, 0.0, -1.0), -2.0, H=40, W=48, views=2)
-    res = patchmatch_refine(images, K, poses, gt * 1.1)  # default (2, 2, 2): no 10x12 level
-    same = patchmatch_refine(images, K, poses, gt * 1.1, config=PatchMatchConfig(iters=(4, 2)))
+    res = patchmatch_refine(images, K, poses, gt * 1.1)  # default (4, 2, 2): no 10x12 level
+    same = patchmatch_refine(images, K, poses, gt * 1.1, config=PatchMatchConfig(iters=(6, 2)))
     assert torch.equal(res.depth, same.depth)
 
 
@@ -980,3 +980,57 @@ def test_a_plane_left_behind_the_camera_takes_the_seed_depth(monkeypatch):
     others = torch.ones_like(seed, dtype=torch.bool)
     others[5, 7] = others[20, 30] = False
     assert torch.equal(res.depth[others], clean.depth[others])
+
+
+def test_rescore_gives_the_costs_of_planes_changed_in_place():
+    from gdmvs.patchmatch import _iterate, _State
+
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=48, W=64)
+    cfg = PatchMatchConfig(chunk_pixels=500)
+    sc = _prepare(images, K, poses[1:], 1.1 * gt, torch.ones_like(gt), cfg)
+    state = _State(sc, [(sc.prior_inv, torch.tensor([0.0, 0, -1]).expand(len(sc.order), 3))], cfg)
+    _iterate(state, 1, cfg, torch.Generator().manual_seed(0), coarsest=True, finest=False)
+    N = len(state.inv)
+    changed = torch.arange(N) % 3 == 0
+    state.inv = torch.where(changed, state.inv * 1.05, state.inv)  # as the median does
+    stale = state.per_source.clone()
+    state.rescore(changed)
+    every = slice(0, N)
+    fresh = _source_costs(sc, every, state.inv, state.normal)
+    assert not torch.allclose(stale[:, changed], fresh[:, changed], rtol=0, atol=1e-3)
+    assert torch.equal(state.per_source[:, ~changed], stale[:, ~changed])
+    assert torch.allclose(state.per_source, fresh, rtol=0, atol=1e-5)
+    # What select() of each pixel's plane alone leaves: its view weights and totals.
+    ref = _State(sc, [(state.inv.clone(), state.normal.clone())], cfg)
+    for name in ("weights", "photo", "cost", "per_source"):
+        assert torch.allclose(getattr(state, name), getattr(ref, name), rtol=0, atol=1e-5), name
+
+
+@pytest.mark.parametrize("between", [True, False])
+def test_median_between_filters_the_finest_levels_planes_between_its_iterations(
+    monkeypatch, between
+):
+    import gdmvs.patchmatch as pm
+
+    images, K, poses, gt = plane_scene(*PLANES["slanted"], H=48, W=64)
+    calls: list[tuple[int, int]] = []  # (pixels of the level, iterations run there so far)
+    real_median, real_iterate = pm._median_state, pm._iterate
+    done: dict[int, int] = {}
+
+    def median_spy(state, image, K, cfg):
+        calls.append((len(state.inv), done.get(len(state.inv), 0)))
+        return real_median(state, image, K, cfg)
+
+    def iterate_spy(state, iters, cfg, gen, coarsest, finest, first=0):
+        real_iterate(state, iters, cfg, gen, coarsest, finest, first)
+        done[len(state.inv)] = done.get(len(state.inv), 0) + iters
+
+    monkeypatch.setattr(pm, "_median_state", median_spy)
+    monkeypatch.setattr(pm, "_iterate", iterate_spy)
+    cfg = PatchMatchConfig(iters=(1, 3), median_between=between)
+    res = patchmatch_refine(images, K, poses, 1.1 * gt, config=cfg)
+    coarse, fine = 24 * 32, 48 * 64
+    want = [(coarse, 1)] + ([(fine, 1), (fine, 2)] if between else [])
+    assert calls == want
+    assert done == {coarse: 1, fine: 3}
+    assert float(interior(res.depth / gt - 1, 8).abs().median()) < 1e-2

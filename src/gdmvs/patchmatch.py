@@ -77,9 +77,9 @@ class PatchMatchConfig:
     Attributes:
         iters: red-black iterations (each updates every pixel once) per level
             of a pyramid, from the coarsest to the input's resolution; each
-            level halves the resolution of the next. ``(2, 2, 2)``: two at a
+            level halves the resolution of the next. ``(4, 2, 2)``: four at a
             quarter of the resolution, two at half, then two at full
-            (``(2, 2, 1)`` until this release).
+            (``(2, 2, 2)`` until this release).
         window_radius: half-size of the matching window, pixels.
         window_step: distance between window samples along the rows and
             columns (2: every other pixel, so radius 4 gives 5 x 5 samples
@@ -104,12 +104,18 @@ class PatchMatchConfig:
             per-pixel view weights shared by every candidate of an iteration
             (soft ACMM-style view selection), or ``"topk"``, the mean of each
             candidate's ``top_k`` best sources.
-        view_sigma: ``"weighted"``: the cost scale of the view weights.
+        view_sigma: ``"weighted"``: the cost scale of the view weights
+            (0.15; 0.2 until this release).
         top_k: ``"topk"``: the sources kept per pixel and candidate.
         prior_weight: weight of the network prior ``w c huber(log(d / d_net),
             prior_scale)``, ``c`` the network's confidence; 0 turns it off.
+            Without texture every candidate costs the same, so there the
+            prior alone decides whatever its weight; elsewhere the weight
+            trades it against the match (0.05; 0.25 until this release,
+            when the plane median took over keeping weak matches from
+            running off).
         prior_scale: relative depth error where the prior turns from
-            quadratic to linear.
+            quadratic to linear (0.2; 0.1 until this release).
         coarse_prior_cost: at each level but the coarsest, the prior's depth
             is the coarser level's plane where that level's window had
             texture and its plane's photometric cost (``1 - NCC``, view
@@ -190,6 +196,10 @@ class PatchMatchConfig:
             too (with that level's image), so that each finer level starts
             from the filtered planes (the coarse prior's costs stay the
             search's).
+        median_between: apply it once between the finest level's
+            iterations too, each plane it changed then scored afresh, so that its later
+            iterations start from filtered planes (new in this release;
+            docs/design.md, step 9).
         median_cost_scale: a neighbour's vote in the median is also weighted
             ``exp(-cost / median_cost_scale)``, ``cost`` its plane's
             photometric cost (``PatchMatchResult.cost``: 1 without texture),
@@ -205,14 +215,14 @@ class PatchMatchConfig:
     Example:
         >>> cfg = PatchMatchConfig()
         >>> cfg.window_samples, cfg.iters
-        (25, (2, 2, 2))
+        (25, (4, 2, 2))
         >>> PatchMatchConfig(top_k=0)
         Traceback (most recent call last):
         ...
         gdmvs.errors.InputError: PatchMatchConfig.top_k: expected an int >= 1, got 0
     """
 
-    iters: tuple[int, ...] = (2, 2, 2)
+    iters: tuple[int, ...] = (4, 2, 2)
     window_radius: int = 3
     window_step: int = 1
     window_pattern: str = "checkerboard"
@@ -221,10 +231,10 @@ class PatchMatchConfig:
     colour: bool = False
     colour_coarse: bool = True
     view_selection: str = "weighted"
-    view_sigma: float = 0.2
+    view_sigma: float = 0.15
     top_k: int = 2
-    prior_weight: float = 0.25
-    prior_scale: float = 0.1
+    prior_weight: float = 0.05
+    prior_scale: float = 0.2
     coarse_prior_cost: float = 0.3
     perturb_px: float = 2.0
     perturb_normal: float = 0.3
@@ -250,6 +260,7 @@ class PatchMatchConfig:
     median_step: int = 4
     median_sigma: float = 0.1
     median_levels: bool = True
+    median_between: bool = True
     median_cost_scale: float = 0.7
     chunk_pixels: int = 1 << 16
     seed: int = 0
@@ -1024,6 +1035,27 @@ class _State:
             self.photo[p], self.cost[p] = best_photo, best_cost
             self.per_source[:, p] = best_per
 
+    def rescore(self, changed: Tensor) -> None:
+        """Score each pixel's current plane afresh, as :meth:`select` of that plane alone would.
+
+        ``changed`` ``(N,)`` marks the planes changed in place since they were
+        scored; the others' per-source costs are still theirs and are not
+        computed again (only their view weights and totals, which
+        :meth:`select` of a single candidate renews).
+        """
+        sc, cfg = self.sc, self.cfg
+        for p, _ in _chunks(slice(0, len(self.inv)), sc.chunk):
+            inv, normal = self.inv[p], self.normal[p]
+            per = self.per_source[:, p].clone()
+            todo = changed[p].nonzero().squeeze(1)
+            if len(todo):
+                per[:, todo] = _source_costs(sc, todo + p.start, inv[todo], normal[todo])
+            per = torch.where(_usable(sc, p, inv, normal), per, torch.full_like(per, _UNSEEN_COST))
+            weights = _view_weights(per, cfg.view_sigma)
+            self.weights[:, p] = weights
+            self.photo[p], self.cost[p] = self._score(p, per, weights, inv)
+            self.per_source[:, p] = per
+
     def _candidate_costs(
         self,
         p: slice,
@@ -1157,8 +1189,12 @@ def _iterate(
     gen: torch.Generator,
     coarsest: bool,
     finest: bool,
+    first: int = 0,
 ) -> None:
     """Red-black PatchMatch: propagation, then perturbations and random planes, per half.
+
+    ``first``: how many of the level's iterations ran before (the radii go on
+    halving from there).
 
     The random planes are drawn at the coarsest level only; the normals are
     perturbed at every level but the finest of several, there only with
@@ -1169,7 +1205,7 @@ def _iterate(
     N = len(sc.order)
     dev = sc.rays.device
     halves = [slice(0, sc.half), slice(sc.half, N)]
-    for it in range(iters):
+    for it in range(first, first + iters):
         radius_px = cfg.perturb_px * 0.5**it
         angle = cfg.perturb_normal * 0.5**it
         for px in halves:
@@ -1285,7 +1321,15 @@ def patchmatch_refine(
         else:
             seeds = [_random_planes(sc, gen)]
         state = _State(sc, seeds, cfg)
-        _iterate(state, iters, cfg, gen, coarsest, finest)
+        if finest and cfg.median_between:
+            # The finest level's later iterations start from filtered planes, as each
+            # finer level does from the coarser level's (median_levels).
+            for it in range(iters):
+                if it > 0:
+                    state.rescore(_median_state(state, imgs[0], K_l[0], cfg))
+                _iterate(state, 1, cfg, gen, coarsest, finest, first=it)
+        else:
+            _iterate(state, iters, cfg, gen, coarsest, finest)
         if not finest and cfg.median_levels:
             _median_state(state, imgs[0], K_l[0], cfg)
         if finest and cfg.subpixel_px > 0:
@@ -2028,8 +2072,11 @@ def _plane_median(
     )
 
 
-def _median_state(state: _State, image: Tensor, K: Tensor, cfg: PatchMatchConfig) -> None:
-    """:func:`plane_median` over a level's planes, in place (its costs stay the search's)."""
+def _median_state(state: _State, image: Tensor, K: Tensor, cfg: PatchMatchConfig) -> Tensor:
+    """:func:`plane_median` over a level's planes, in place (its costs stay the search's).
+
+    Returns ``(N,)`` where a plane changed.
+    """
     inv, normal = _plane_median(
         state.raster(state.inv),
         state.raster(state.normal),
@@ -2038,8 +2085,10 @@ def _median_state(state: _State, image: Tensor, K: Tensor, cfg: PatchMatchConfig
         state.raster(state.photo),
         cfg,
     )
-    state.inv = inv.reshape(-1)[state.sc.order]
-    state.normal = normal.reshape(-1, 3)[state.sc.order]
+    inv, normal = inv.reshape(-1)[state.sc.order], normal.reshape(-1, 3)[state.sc.order]
+    changed = (inv != state.inv) | (normal != state.normal).any(-1)
+    state.inv, state.normal = inv, normal
+    return changed
 
 
 def _check_source_depths(source_depths: Tensor, images: Tensor) -> Tensor:
