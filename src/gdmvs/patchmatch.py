@@ -197,9 +197,9 @@ class PatchMatchConfig:
             from the filtered planes (the coarse prior's costs stay the
             search's).
         median_between: apply it once between the finest level's
-            iterations too, each plane it changed then scored afresh, so that its later
-            iterations start from filtered planes (new in this release;
-            docs/design.md, step 9).
+            iterations too, each plane it changed then scored afresh, so
+            that its later iterations start from filtered planes (new in
+            this release; docs/design.md, step 9).
         median_cost_scale: a neighbour's vote in the median is also weighted
             ``exp(-cost / median_cost_scale)``, ``cost`` its plane's
             photometric cost (``PatchMatchResult.cost``: 1 without texture),
@@ -2075,7 +2075,8 @@ def _plane_median(
 def _median_state(state: _State, image: Tensor, K: Tensor, cfg: PatchMatchConfig) -> Tensor:
     """:func:`plane_median` over a level's planes, in place (its costs stay the search's).
 
-    Returns ``(N,)`` where a plane changed.
+    Returns ``(N,)`` where a plane changed, for :meth:`_State.rescore` when
+    the level's search goes on from these planes.
     """
     inv, normal = _plane_median(
         state.raster(state.inv),
